@@ -1,0 +1,234 @@
+"""ipmc: calibrated camera metrology of bending IPMC actuators.
+
+Measure tip displacement and bending angle of a clamped strip filmed against a
+printed reference circle, frame by frame; render scenes with exact ground
+truth; compare series. Run ``ipmc COMMAND --help`` for each command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["build_parser", "main"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the examples' line breaks and shows defaults."""
+
+
+def _add_command(subparsers, name: str, *, summary: str, example: str) -> argparse.ArgumentParser:
+    return subparsers.add_parser(
+        name,
+        help=summary,
+        description=summary,
+        epilog=f"example:\n{example}",
+        formatter_class=_Formatter,
+    )
+
+
+def _error(message: str) -> int:
+    print(f"ipmc: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _progress_bar(total: int | None, description: str):
+    """A tqdm bar on standard error, shown only when it is a terminal."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=description, unit="frame", disable=None, leave=False,
+                file=sys.stderr, dynamic_ncols=True)
+
+
+# ----------------------------------------------------------------------------- measure
+
+
+def _add_frame_selection(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("frame selection")
+    group.add_argument("--start", type=int, default=0, help="first source frame index to read")
+    group.add_argument("--stop", type=int, default=None,
+                       help="stop before this source frame index (default: the end)")
+    group.add_argument("--step", type=int, default=1, help="read every STEP-th frame")
+    group.add_argument("--roi", default=None, metavar="X,Y,W,H",
+                       help="crop every frame to this rectangle in pixels")
+    group.add_argument("--fps", type=float, default=None,
+                       help="frame rate for frame times (overrides a video's metadata; "
+                            "image sequences have no times without it)")
+
+
+def _register_measure(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "measure",
+        summary="measure every frame of a video, image folder or glob",
+        example=(
+            "  ipmc measure clip.mp4 --out results/sample01\n"
+            "  ipmc measure 'frames/*.png' --out results/s02 --fps 50 --roi 100,0,900,700\n"
+            "writes results/sample01/measurements.csv (one row per frame) and run.json"
+        ),
+    )
+    parser.add_argument("source", help="video file, folder of images, or a quoted glob")
+    parser.add_argument("--out", required=True, type=Path, help="results folder")
+    parser.add_argument("--mode", choices=["paper"], default="paper",
+                        help="measurement method: 'paper' is the published method, exactly")
+    parser.add_argument("--threshold", type=float, default=120.0,
+                        help="grey level; darker pixels are the strip and the circle")
+    parser.add_argument("--blur", type=int, default=5,
+                        help="side of the Gaussian blur kernel in pixels (odd)")
+    parser.add_argument("--circle-diameter-mm", type=float, default=50.0,
+                        help="printed diameter of the reference circle")
+    parser.add_argument("--reference", type=int, default=None, metavar="INDEX",
+                        help="source index of the reference frame (default: the first read)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing results folder")
+    _add_frame_selection(parser)
+    parser.set_defaults(func=_run_measure)
+
+
+def _open_source(args: argparse.Namespace):
+    from metrology.frames import open_frames, parse_roi
+
+    roi = parse_roi(args.roi) if args.roi else None
+    return open_frames(args.source, start=args.start, stop=args.stop, step=args.step,
+                       roi=roi, fps=args.fps)
+
+
+def _run_measure(args: argparse.Namespace) -> int:
+    from metrology.paper import PaperParameters
+    from metrology.pipeline import MeasureSettings, run_measurement
+
+    try:
+        parameters = PaperParameters(threshold=args.threshold, blur_kernel_px=args.blur,
+                                     circle_diameter_mm=args.circle_diameter_mm)
+    except ValueError as error:
+        return _error(str(error))
+    source = _open_source(args)
+    settings = MeasureSettings(mode=args.mode, paper=parameters, reference_index=args.reference)
+    with _progress_bar(len(source) or None, "measure") as bar:
+        summary = run_measurement(
+            source, args.out, settings, overwrite=args.overwrite,
+            command_line=["ipmc", *sys.argv[1:]], progress=lambda row: bar.update(),
+        )
+    flagged = summary.n_frames - summary.status_counts.get("ok", 0)
+    counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
+    print(f"measured {summary.n_frames} frames ({counts}); scale "
+          f"{summary.reference.scale_px_per_mm:.4f} px/mm")
+    if flagged:
+        print(f"{flagged} flagged frame(s): see the status and message columns")
+    print(f"wrote {summary.out_dir / 'measurements.csv'} and {summary.out_dir / 'run.json'}")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- compare
+
+
+def _register_compare(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "compare",
+        summary="N, MAE, RMSE and max |error| of a measured series against a reference",
+        example=(
+            "  ipmc compare Manual_Method_Displacement.txt Vision_System_Displacement.txt\n"
+            "  ipmc compare scene/truth.csv out/measurements.csv \\\n"
+            "      --reference-column displacement_mm --measured-column paper_displacement_mm\n"
+            "a series is a file of one number a line, or a CSV column; CSV files with a\n"
+            "'frame' column are paired by frame, others line by line"
+        ),
+    )
+    parser.add_argument("reference", type=Path, help="reference series file")
+    parser.add_argument("measured", type=Path, help="measured series file")
+    parser.add_argument("--column", default=None,
+                        help="CSV column to read from both files")
+    parser.add_argument("--reference-column", default=None,
+                        help="CSV column of the reference file (overrides --column)")
+    parser.add_argument("--measured-column", default=None,
+                        help="CSV column of the measured file (overrides --column)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=_run_compare)
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    import json
+
+    from metrology.compare import compare_files
+
+    stats = compare_files(
+        args.reference, args.measured,
+        reference_column=args.reference_column or args.column,
+        measured_column=args.measured_column or args.column,
+    )
+    if args.json:
+        print(json.dumps(stats.as_dict()))
+        return EXIT_OK
+    print(f"N {stats.n}")
+    print(f"MAE {stats.mae:.9f}")
+    print(f"RMSE {stats.rmse:.9f}")
+    print(f"max_abs_error {stats.max_abs_error:.9f}")
+    if stats.n_missing:
+        print(f"missing {stats.n_missing}")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``ipmc`` argument parser with every command."""
+    from metrology import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="ipmc",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "examples:\n"
+            "  ipmc demo                          render, measure and compare a scene\n"
+            "  ipmc measure clip.mp4 --out res    measure a video in the paper's mode\n"
+            "  ipmc synth paper --out scene       render a scene with ground truth"
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"ipmc {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _register_measure(subparsers)
+    _register_compare(subparsers)
+    return parser
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from metrology.errors import MetrologyError
+
+    errors: list[type[BaseException]] = [MetrologyError]
+    try:
+        from calibration.errors import CalibrationError
+    except ImportError:  # pragma: no cover - the calibration stage is optional here
+        pass
+    else:
+        errors.append(CalibrationError)
+    return tuple(errors)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; return the exit status.
+
+    Errors in the input (missing files, unreadable sources, unusable reference
+    frames, ...) print one line on standard error and return 2.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except _known_errors() as error:
+        return _error(str(error))
+    except KeyboardInterrupt:
+        print("ipmc: interrupted; rows measured so far are kept", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,420 @@
+"""Frame sources: stream frames from a video, a folder of images or a glob.
+
+A source never holds the whole clip in memory: frames are decoded one at a
+time as the caller iterates. Image sequences are read in natural order
+(``frame_2.png`` before ``frame_10.png``). Each frame carries its index in the
+source, its file name (or its position in the video) and its time.
+
+A frame that cannot be decoded does not stop the iteration: it arrives with
+``image=None`` and an ``error`` that says why, so the caller can flag its row
+and go on. A source that cannot be opened at all raises
+:class:`~metrology.errors.FrameSourceError`.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from metrology.errors import FrameSourceError
+
+__all__ = [
+    "IMAGE_EXTENSIONS",
+    "Frame",
+    "FrameSource",
+    "RegionOfInterest",
+    "natural_sort_key",
+    "open_frames",
+    "parse_roi",
+]
+
+#: File extensions read as still images (lower case, with the dot).
+IMAGE_EXTENSIONS = frozenset(
+    {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm", ".pbm", ".jp2"}
+)
+
+_GLOB_CHARACTERS = re.compile(r"[*?\[]")
+_DIGITS = re.compile(r"(\d+)")
+
+
+def natural_sort_key(name: str) -> tuple:
+    """Key that sorts names with embedded numbers in natural order.
+
+    Parameters
+    ----------
+    name : str
+        A file name or path.
+
+    Returns
+    -------
+    tuple
+        Alternating text (case-folded) and integer parts.
+
+    Examples
+    --------
+    >>> sorted(["frame_10.png", "frame_2.png", "frame_1.png"], key=natural_sort_key)
+    ['frame_1.png', 'frame_2.png', 'frame_10.png']
+    """
+    parts = _DIGITS.split(name)
+    return tuple(int(part) if part.isdigit() else part.casefold() for part in parts)
+
+
+@dataclass(frozen=True)
+class RegionOfInterest:
+    """A crop rectangle in pixels: columns ``x:x+width``, rows ``y:y+height``."""
+
+    x: int
+    y: int
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        if self.x < 0 or self.y < 0 or self.width <= 0 or self.height <= 0:
+            raise FrameSourceError(
+                f"region of interest x={self.x}, y={self.y}, w={self.width}, h={self.height}: "
+                "expected x, y >= 0 and w, h > 0"
+            )
+
+    def crop(self, image: np.ndarray, *, frame_name: str) -> np.ndarray:
+        """Return the view of ``image`` inside the rectangle.
+
+        Raises
+        ------
+        FrameSourceError
+            If the rectangle does not fit inside the image.
+        """
+        rows, cols = image.shape[:2]
+        if self.x + self.width > cols or self.y + self.height > rows:
+            raise FrameSourceError(
+                f"{frame_name}: region of interest {self.x},{self.y},{self.width},{self.height} "
+                f"does not fit in the {cols}x{rows} frame"
+            )
+        return image[self.y : self.y + self.height, self.x : self.x + self.width]
+
+
+def parse_roi(text: str) -> RegionOfInterest:
+    """Parse ``"x,y,w,h"`` (pixels) into a :class:`RegionOfInterest`.
+
+    Examples
+    --------
+    >>> parse_roi("10,20,300,200")
+    RegionOfInterest(x=10, y=20, width=300, height=200)
+    """
+    parts = text.split(",")
+    try:
+        x, y, width, height = (int(part) for part in parts)
+    except ValueError:
+        raise FrameSourceError(
+            f"region of interest {text!r}: expected four integers x,y,w,h in pixels"
+        ) from None
+    return RegionOfInterest(x, y, width, height)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame of a source.
+
+    Attributes
+    ----------
+    index : int
+        Position of the frame in the source (0-based, before any selection).
+    name : str
+        File name for image sequences; ``"<video name>#<index>"`` for videos.
+    time_s : float or None
+        ``index / fps`` when a frame rate is known, else None.
+    image : (H, W, 3) ndarray of uint8 or None
+        The decoded BGR frame, cropped to the region of interest; None when the
+        frame could not be decoded.
+    error : str or None
+        Why the frame could not be decoded; None for a good frame.
+    """
+
+    index: int
+    name: str
+    time_s: float | None
+    image: np.ndarray | None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when the frame was decoded."""
+        return self.image is not None
+
+
+@dataclass(frozen=True)
+class FrameSource:
+    """A resolved, openable frame source.
+
+    Use :func:`open_frames` to make one; iterate it to stream frames.
+
+    Attributes
+    ----------
+    kind : {'video', 'folder', 'glob', 'image'}
+        What the source is.
+    location : str
+        The path or pattern as the user gave it.
+    files : tuple of Path
+        The image files in natural order (empty for videos).
+    fps : float or None
+        Frame rate used for times: the user's, else the video's metadata.
+    fps_source : {'user', 'metadata', 'none'}
+        Where ``fps`` came from.
+    frame_count : int or None
+        Number of frames in the whole source, when known (a video's count is
+        its container's claim).
+    start, stop, step : int, int or None, int
+        Selection of source indices ``range(start, stop, step)``.
+    roi : RegionOfInterest or None
+        Crop applied to every frame.
+    """
+
+    kind: str
+    location: str
+    files: tuple[Path, ...]
+    fps: float | None
+    fps_source: str
+    frame_count: int | None
+    start: int = 0
+    stop: int | None = None
+    step: int = 1
+    roi: RegionOfInterest | None = None
+
+    def selected_indices(self) -> range | None:
+        """The source indices this selection reads, when the length is known."""
+        if self.frame_count is None:
+            return None
+        stop = self.frame_count if self.stop is None else min(self.stop, self.frame_count)
+        return range(self.start, stop, self.step)
+
+    def __len__(self) -> int:
+        indices = self.selected_indices()
+        return 0 if indices is None else len(indices)
+
+    def __iter__(self) -> Iterator[Frame]:
+        if self.kind == "video":
+            yield from self._iter_video()
+        else:
+            yield from self._iter_files()
+
+    def read(self, index: int) -> Frame:
+        """Read the one frame at source ``index`` (ignores the selection).
+
+        Raises
+        ------
+        FrameSourceError
+            If the source has no frame at that index.
+        """
+        if self.kind != "video":
+            if not 0 <= index < len(self.files):
+                raise FrameSourceError(
+                    f"{self.location}: no frame {index} (the source has {len(self.files)} frames)"
+                )
+            return self._read_file(index, self.files[index])
+        selection = FrameSource(
+            kind=self.kind,
+            location=self.location,
+            files=self.files,
+            fps=self.fps,
+            fps_source=self.fps_source,
+            frame_count=self.frame_count,
+            start=index,
+            stop=index + 1,
+            step=1,
+            roi=self.roi,
+        )
+        for frame in selection:
+            return frame
+        raise FrameSourceError(
+            f"{self.location}: no frame {index} (the video ended before it)"
+        )
+
+    def _time(self, index: int) -> float | None:
+        return None if self.fps is None else index / self.fps
+
+    def _finish(self, index: int, name: str, image: np.ndarray | None, error: str | None) -> Frame:
+        if image is not None and self.roi is not None:
+            image = self.roi.crop(image, frame_name=name)
+        return Frame(index=index, name=name, time_s=self._time(index), image=image, error=error)
+
+    def _read_file(self, index: int, path: Path) -> Frame:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        error = None
+        if image is None:
+            error = f"cannot decode image file {path} (truncated, corrupt or not an image)"
+        return self._finish(index, path.name, image, error)
+
+    def _iter_files(self) -> Iterator[Frame]:
+        stop = len(self.files) if self.stop is None else min(self.stop, len(self.files))
+        first_shape: tuple[int, ...] | None = None
+        for index in range(self.start, stop, self.step):
+            frame = self._read_file(index, self.files[index])
+            if frame.image is not None:
+                if first_shape is None:
+                    first_shape = frame.image.shape
+                elif frame.image.shape != first_shape:
+                    frame = Frame(
+                        index=frame.index,
+                        name=frame.name,
+                        time_s=frame.time_s,
+                        image=None,
+                        error=(
+                            f"image file {self.files[index]} is "
+                            f"{frame.image.shape[1]}x{frame.image.shape[0]}, the sequence "
+                            f"started with {first_shape[1]}x{first_shape[0]}"
+                        ),
+                    )
+            yield frame
+
+    def _iter_video(self) -> Iterator[Frame]:
+        capture = _open_video(self.location)
+        name = Path(self.location).name
+        try:
+            index = 0
+            while self.stop is None or index < self.stop:
+                wanted = index >= self.start and (index - self.start) % self.step == 0
+                if not wanted:
+                    if not capture.grab():
+                        return
+                    index += 1
+                    continue
+                ok, image = capture.read()
+                if not ok:
+                    return
+                yield self._finish(index, f"{name}#{index}", image, None)
+                index += 1
+        finally:
+            capture.release()
+
+
+def _open_video(location: str) -> cv2.VideoCapture:
+    capture = cv2.VideoCapture(location, cv2.CAP_FFMPEG)
+    if not capture.isOpened():
+        capture.release()
+        raise FrameSourceError(
+            f"{location}: not an image, and OpenCV's FFmpeg backend cannot open it as a video"
+        )
+    return capture
+
+
+def _probe_video(location: str) -> tuple[float | None, int | None]:
+    """Open the video, check it yields a first frame, return (fps, frame count)."""
+    capture = _open_video(location)
+    try:
+        fps = capture.get(cv2.CAP_PROP_FPS)
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, _ = capture.read()
+    finally:
+        capture.release()
+    if not ok:
+        raise FrameSourceError(f"{location}: the video opens but has no frames to decode")
+    return (fps if fps and np.isfinite(fps) and fps > 0 else None), (count if count > 0 else None)
+
+
+def _image_files(paths: list[Path]) -> list[Path]:
+    files = [path for path in paths if path.suffix.lower() in IMAGE_EXTENSIONS and path.is_file()]
+    return sorted(files, key=lambda path: natural_sort_key(path.name))
+
+
+def open_frames(
+    source: str | os.PathLike,
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    step: int = 1,
+    roi: RegionOfInterest | None = None,
+    fps: float | None = None,
+) -> FrameSource:
+    """Resolve a frame source and check that it can be read.
+
+    Parameters
+    ----------
+    source : str or path
+        A video file OpenCV's FFmpeg backend opens (mp4, avi, mov, ...), a
+        folder of images, a single image, or a glob pattern such as
+        ``"shots/*.png"`` (quote it in a shell).
+    start, stop, step : int
+        Read the source indices ``range(start, stop, step)``; ``stop=None``
+        reads to the end.
+    roi : RegionOfInterest, optional
+        Crop every frame to this rectangle.
+    fps : float, optional
+        Frame rate for frame times. Overrides a video's metadata; required for
+        times of image sequences (their times are None without it).
+
+    Returns
+    -------
+    FrameSource
+        Iterate it to stream :class:`Frame` objects.
+
+    Raises
+    ------
+    FrameSourceError
+        The path does not exist, a folder is empty or holds no images, a glob
+        matches no images, a file is neither image nor video, a video cannot be
+        opened or has no frames, or the selection is invalid.
+    """
+    if start < 0:
+        raise FrameSourceError(f"--start {start}: expected a frame index >= 0")
+    if step < 1:
+        raise FrameSourceError(f"--step {step}: expected an integer >= 1")
+    if stop is not None and stop <= start:
+        raise FrameSourceError(f"--stop {stop}: expected a frame index greater than --start {start}")
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise FrameSourceError(f"--fps {fps}: expected a positive frame rate")
+
+    location = os.fspath(source)
+    path = Path(location)
+    fps_source = "user" if fps is not None else "none"
+    common = {"start": start, "stop": stop, "step": step, "roi": roi}
+
+    if path.is_dir():
+        entries = list(path.iterdir())
+        if not entries:
+            raise FrameSourceError(f"{location}: the folder is empty")
+        files = _image_files(entries)
+        if not files:
+            examples = ", ".join(sorted(entry.name for entry in entries)[:3])
+            raise FrameSourceError(
+                f"{location}: the folder holds no images ({len(entries)} entries, e.g. "
+                f"{examples}; expected {', '.join(sorted(IMAGE_EXTENSIONS))})"
+            )
+        return _checked(FrameSource("folder", location, tuple(files), fps, fps_source,
+                                    len(files), **common))
+
+    if path.is_file():
+        if path.suffix.lower() in IMAGE_EXTENSIONS:
+            return _checked(FrameSource("image", location, (path,), fps, fps_source, 1, **common))
+        video_fps, count = _probe_video(location)
+        if fps is None and video_fps is not None:
+            fps, fps_source = video_fps, "metadata"
+        return _checked(FrameSource("video", location, (), fps, fps_source, count, **common))
+
+    if path.exists():
+        raise FrameSourceError(f"{location}: neither a file nor a folder")
+
+    if _GLOB_CHARACTERS.search(location):
+        matches = [Path(match) for match in _glob.glob(location)]
+        files = _image_files(matches)
+        if not files:
+            what = "no files" if not matches else f"{len(matches)} paths but no images"
+            raise FrameSourceError(f"{location}: the pattern matched {what}")
+        return _checked(FrameSource("glob", location, tuple(files), fps, fps_source,
+                                    len(files), **common))
+
+    raise FrameSourceError(f"{location}: no such file or folder")
+
+
+def _checked(source: FrameSource) -> FrameSource:
+    if source.kind != "video" and source.start >= len(source.files):
+        raise FrameSourceError(
+            f"{source.location}: --start {source.start} is past the last frame "
+            f"({len(source.files)} frames)"
+        )
+    return source

@@ -1,0 +1,142 @@
+"""Result files: a CSV table written row by row, and the run's JSON record.
+
+Rows are flushed as they are written so an interrupted run keeps every row it
+measured. Missing numbers are written as empty cells.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any, TextIO
+
+from metrology.errors import OutputExistsError
+
+__all__ = ["CsvRowWriter", "format_cell", "prepare_output_folder", "write_json"]
+
+
+def format_cell(value: Any) -> str:
+    """Text of one CSV cell: full float precision, empty for None and NaN."""
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if math.isnan(value) else repr(value)
+    return str(value)
+
+
+class CsvRowWriter:
+    """Write dictionaries as CSV rows, flushing each one to disk.
+
+    Parameters
+    ----------
+    path : Path
+        The CSV file (created or truncated).
+    columns : sequence of str
+        Header, in order. Keys of a row not in it are an error.
+    """
+
+    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self.rows_written = 0
+        self._file: TextIO = self.path.open("w", newline="")
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(self.columns)
+        self._file.flush()
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        """Write one row and flush it."""
+        unknown = set(row) - set(self.columns)
+        if unknown:
+            raise KeyError(f"row has columns not in the header: {sorted(unknown)}")
+        self._writer.writerow([format_cell(row.get(name)) for name in self.columns])
+        self._file.flush()
+        self.rows_written += 1
+
+    def close(self) -> None:
+        """Close the file."""
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()
+
+    def __enter__(self) -> CsvRowWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def _finite(value: Any) -> Any:
+    """Replace NaN and infinities, which JSON does not have, by None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(item) for item in value]
+    return value
+
+
+def write_json(path: Path, record: Mapping[str, Any]) -> None:
+    """Write a JSON record atomically (a temporary file, then a rename)."""
+    path = Path(path)
+    temporary = path.with_suffix(path.suffix + ".tmp")
+    temporary.write_text(
+        json.dumps(_finite(dict(record)), indent=2, default=_json_default) + "\n"
+    )
+    temporary.replace(path)
+
+
+def prepare_output_folder(path: Path, *, overwrite: bool, marker: str) -> Path:
+    """Create an output folder, refusing to overwrite results without permission.
+
+    Parameters
+    ----------
+    path : Path
+        The folder.
+    overwrite : bool
+        Replace an existing folder's contents.
+    marker : str
+        File name whose presence shows the folder holds results (e.g.
+        ``"run.json"``).
+
+    Raises
+    ------
+    OutputExistsError
+        The folder exists, is not empty and ``overwrite`` is False; or it is a file.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputExistsError(f"{path}: exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        if not overwrite:
+            raise OutputExistsError(
+                f"{path}: the folder exists and is not empty; pass --overwrite to replace it "
+                "or choose another --out"
+            )
+        if not (path / marker).exists():
+            raise OutputExistsError(
+                f"{path}: the folder holds files that are not results of this tool "
+                f"(no {marker}); refusing to delete them even with --overwrite"
+            )
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
