@@ -42,8 +42,15 @@ def _progress_bar(total: int | None, description: str):
     """A tqdm bar on standard error, shown only when it is a terminal."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=description, unit="frame", disable=None, leave=False,
-                file=sys.stderr, dynamic_ncols=True)
+    return tqdm(
+        total=total,
+        desc=description,
+        unit="frame",
+        disable=None,
+        leave=False,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
 
 
 # ----------------------------------------------------------------------------- measure
@@ -52,14 +59,26 @@ def _progress_bar(total: int | None, description: str):
 def _add_frame_selection(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("frame selection")
     group.add_argument("--start", type=int, default=0, help="first source frame index to read")
-    group.add_argument("--stop", type=int, default=None,
-                       help="stop before this source frame index (default: the end)")
+    group.add_argument(
+        "--stop",
+        type=int,
+        default=None,
+        help="stop before this source frame index (default: the end)",
+    )
     group.add_argument("--step", type=int, default=1, help="read every STEP-th frame")
-    group.add_argument("--roi", default=None, metavar="X,Y,W,H",
-                       help="crop every frame to this rectangle in pixels")
-    group.add_argument("--fps", type=float, default=None,
-                       help="frame rate for frame times (overrides a video's metadata; "
-                            "image sequences have no times without it)")
+    group.add_argument(
+        "--roi",
+        default=None,
+        metavar="X,Y,W,H",
+        help="crop every frame to this rectangle in pixels",
+    )
+    group.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="frame rate for frame times (overrides a video's metadata; "
+        "image sequences have no times without it)",
+    )
 
 
 def _register_measure(subparsers) -> None:
@@ -75,18 +94,37 @@ def _register_measure(subparsers) -> None:
     )
     parser.add_argument("source", help="video file, folder of images, or a quoted glob")
     parser.add_argument("--out", required=True, type=Path, help="results folder")
-    parser.add_argument("--mode", choices=["paper"], default="paper",
-                        help="measurement method: 'paper' is the published method, exactly")
-    parser.add_argument("--threshold", type=float, default=120.0,
-                        help="grey level; darker pixels are the strip and the circle")
-    parser.add_argument("--blur", type=int, default=5,
-                        help="side of the Gaussian blur kernel in pixels (odd)")
-    parser.add_argument("--circle-diameter-mm", type=float, default=50.0,
-                        help="printed diameter of the reference circle")
-    parser.add_argument("--reference", type=int, default=None, metavar="INDEX",
-                        help="source index of the reference frame (default: the first read)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing results folder")
+    parser.add_argument(
+        "--mode",
+        choices=["paper"],
+        default="paper",
+        help="measurement method: 'paper' is the published method, exactly",
+    )
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=120.0,
+        help="grey level; darker pixels are the strip and the circle",
+    )
+    parser.add_argument(
+        "--blur", type=int, default=5, help="side of the Gaussian blur kernel in pixels (odd)"
+    )
+    parser.add_argument(
+        "--circle-diameter-mm",
+        type=float,
+        default=50.0,
+        help="printed diameter of the reference circle",
+    )
+    parser.add_argument(
+        "--reference",
+        type=int,
+        default=None,
+        metavar="INDEX",
+        help="source index of the reference frame (default: the first read)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing results folder"
+    )
     _add_frame_selection(parser)
     parser.set_defaults(func=_run_measure)
 
@@ -95,8 +133,9 @@ def _open_source(args: argparse.Namespace):
     from metrology.frames import open_frames, parse_roi
 
     roi = parse_roi(args.roi) if args.roi else None
-    return open_frames(args.source, start=args.start, stop=args.stop, step=args.step,
-                       roi=roi, fps=args.fps)
+    return open_frames(
+        args.source, start=args.start, stop=args.stop, step=args.step, roi=roi, fps=args.fps
+    )
 
 
 def _run_measure(args: argparse.Namespace) -> int:
@@ -104,21 +143,30 @@ def _run_measure(args: argparse.Namespace) -> int:
     from metrology.pipeline import MeasureSettings, run_measurement
 
     try:
-        parameters = PaperParameters(threshold=args.threshold, blur_kernel_px=args.blur,
-                                     circle_diameter_mm=args.circle_diameter_mm)
+        parameters = PaperParameters(
+            threshold=args.threshold,
+            blur_kernel_px=args.blur,
+            circle_diameter_mm=args.circle_diameter_mm,
+        )
     except ValueError as error:
         return _error(str(error))
     source = _open_source(args)
     settings = MeasureSettings(mode=args.mode, paper=parameters, reference_index=args.reference)
     with _progress_bar(len(source) or None, "measure") as bar:
         summary = run_measurement(
-            source, args.out, settings, overwrite=args.overwrite,
-            command_line=["ipmc", *sys.argv[1:]], progress=lambda row: bar.update(),
+            source,
+            args.out,
+            settings,
+            overwrite=args.overwrite,
+            command_line=["ipmc", *sys.argv[1:]],
+            progress=lambda row: bar.update(),
         )
     flagged = summary.n_frames - summary.status_counts.get("ok", 0)
     counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
-    print(f"measured {summary.n_frames} frames ({counts}); scale "
-          f"{summary.reference.scale_px_per_mm:.4f} px/mm")
+    print(
+        f"measured {summary.n_frames} frames ({counts}); scale "
+        f"{summary.reference.scale_px_per_mm:.4f} px/mm"
+    )
     if flagged:
         print(f"{flagged} flagged frame(s): see the status and message columns")
     print(f"wrote {summary.out_dir / 'measurements.csv'} and {summary.out_dir / 'run.json'}")
@@ -143,12 +191,17 @@ def _register_compare(subparsers) -> None:
     )
     parser.add_argument("reference", type=Path, help="reference series file")
     parser.add_argument("measured", type=Path, help="measured series file")
-    parser.add_argument("--column", default=None,
-                        help="CSV column to read from both files")
-    parser.add_argument("--reference-column", default=None,
-                        help="CSV column of the reference file (overrides --column)")
-    parser.add_argument("--measured-column", default=None,
-                        help="CSV column of the measured file (overrides --column)")
+    parser.add_argument("--column", default=None, help="CSV column to read from both files")
+    parser.add_argument(
+        "--reference-column",
+        default=None,
+        help="CSV column of the reference file (overrides --column)",
+    )
+    parser.add_argument(
+        "--measured-column",
+        default=None,
+        help="CSV column of the measured file (overrides --column)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=_run_compare)
 
@@ -159,7 +212,8 @@ def _run_compare(args: argparse.Namespace) -> int:
     from metrology.compare import compare_files
 
     stats = compare_files(
-        args.reference, args.measured,
+        args.reference,
+        args.measured,
         reference_column=args.reference_column or args.column,
         measured_column=args.measured_column or args.column,
     )

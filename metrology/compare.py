@@ -113,9 +113,7 @@ def read_series(path: str | Path, *, column: str | None = None) -> Series:
     has_header = any(not _looks_numeric(cell) for cell in first)
     if not has_header:
         if column is not None:
-            raise SeriesError(
-                f"{path}: --column {column} given, but the file has no header row"
-            )
+            raise SeriesError(f"{path}: --column {column} given, but the file has no header row")
         if len(first) != 1:
             raise SeriesError(f"{path}: {len(first)} values a line and no header; name a column")
         values = [
@@ -128,7 +126,9 @@ def read_series(path: str | Path, *, column: str | None = None) -> Series:
     names = list(rows[0].keys()) if rows else first
     if column is None:
         if len(names) != 1:
-            raise SeriesError(f"{path}: choose a column with --column (columns: {', '.join(names)})")
+            raise SeriesError(
+                f"{path}: choose a column with --column (columns: {', '.join(names)})"
+            )
         column = names[0]
     if column not in names:
         raise SeriesError(f"{path}: no column {column!r} (columns: {', '.join(names)})")
@@ -139,8 +139,10 @@ def read_series(path: str | Path, *, column: str | None = None) -> Series:
     frames = None
     if "frame" in names:
         frames = np.asarray(
-            [int(_parse_number(row["frame"], where=f"{path} row {n} column frame"))
-             for n, row in enumerate(rows, start=2)]
+            [
+                int(_parse_number(row["frame"], where=f"{path} row {n} column frame"))
+                for n, row in enumerate(rows, start=2)
+            ]
         )
     return Series(np.asarray(values, dtype=float), frames, f"{path} [{column}]")
 

@@ -231,9 +231,7 @@ class FrameSource:
         )
         for frame in selection:
             return frame
-        raise FrameSourceError(
-            f"{self.location}: no frame {index} (the video ended before it)"
-        )
+        raise FrameSourceError(f"{self.location}: no frame {index} (the video ended before it)")
 
     def _time(self, index: int) -> float | None:
         return None if self.fps is None else index / self.fps
@@ -365,7 +363,9 @@ def open_frames(
     if step < 1:
         raise FrameSourceError(f"--step {step}: expected an integer >= 1")
     if stop is not None and stop <= start:
-        raise FrameSourceError(f"--stop {stop}: expected a frame index greater than --start {start}")
+        raise FrameSourceError(
+            f"--stop {stop}: expected a frame index greater than --start {start}"
+        )
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise FrameSourceError(f"--fps {fps}: expected a positive frame rate")
 
@@ -385,8 +385,9 @@ def open_frames(
                 f"{location}: the folder holds no images ({len(entries)} entries, e.g. "
                 f"{examples}; expected {', '.join(sorted(IMAGE_EXTENSIONS))})"
             )
-        return _checked(FrameSource("folder", location, tuple(files), fps, fps_source,
-                                    len(files), **common))
+        return _checked(
+            FrameSource("folder", location, tuple(files), fps, fps_source, len(files), **common)
+        )
 
     if path.is_file():
         if path.suffix.lower() in IMAGE_EXTENSIONS:
@@ -405,8 +406,9 @@ def open_frames(
         if not files:
             what = "no files" if not matches else f"{len(matches)} paths but no images"
             raise FrameSourceError(f"{location}: the pattern matched {what}")
-        return _checked(FrameSource("glob", location, tuple(files), fps, fps_source,
-                                    len(files), **common))
+        return _checked(
+            FrameSource("glob", location, tuple(files), fps, fps_source, len(files), **common)
+        )
 
     raise FrameSourceError(f"{location}: no such file or folder")
 

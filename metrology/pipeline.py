@@ -88,9 +88,9 @@ class MeasureSettings:
             "mode": self.mode,
             "paper": asdict(self.paper),
             "reference_index": self.reference_index,
-            "preprocess": None if self.preprocess is None else getattr(
-                self.preprocess, "__name__", type(self.preprocess).__name__
-            ),
+            "preprocess": None
+            if self.preprocess is None
+            else getattr(self.preprocess, "__name__", type(self.preprocess).__name__),
         }
 
 
@@ -138,7 +138,9 @@ def _image_of(frame: Frame, settings: MeasureSettings) -> np.ndarray | None:
     return settings.preprocess(frame.image)
 
 
-def measure_reference(source: FrameSource, settings: MeasureSettings) -> tuple[Frame, PaperReference]:
+def measure_reference(
+    source: FrameSource, settings: MeasureSettings
+) -> tuple[Frame, PaperReference]:
     """Read and measure the reference frame.
 
     Raises

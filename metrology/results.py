@@ -15,6 +15,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, TextIO
 
+import numpy as np
+
 from metrology.errors import OutputExistsError
 
 __all__ = ["CsvRowWriter", "format_cell", "prepare_output_folder", "write_json"]
@@ -24,8 +26,10 @@ def format_cell(value: Any) -> str:
     """Text of one CSV cell: full float precision, empty for None and NaN."""
     if value is None:
         return ""
-    if isinstance(value, float):
-        return "" if math.isnan(value) else repr(value)
+    if isinstance(value, float | np.floating):
+        return "" if math.isnan(value) else repr(float(value))
+    if isinstance(value, np.integer):
+        return str(int(value))
     return str(value)
 
 
@@ -99,9 +103,7 @@ def write_json(path: Path, record: Mapping[str, Any]) -> None:
     """Write a JSON record atomically (a temporary file, then a rename)."""
     path = Path(path)
     temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(
-        json.dumps(_finite(dict(record)), indent=2, default=_json_default) + "\n"
-    )
+    temporary.write_text(json.dumps(_finite(dict(record)), indent=2, default=_json_default) + "\n")
     temporary.replace(path)
 
 

@@ -1,0 +1,54 @@
+"""Shared test helpers: tiny hand-drawn scenes and frame folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+SEED_RAW_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "raw-data"
+
+
+def drawn_scene(
+    tip_shift_px: float = 0.0,
+    *,
+    size: tuple[int, int] = (320, 240),
+    circle: bool = True,
+    strip: bool = True,
+) -> np.ndarray:
+    """A white frame with a black disc (left) and a dark strip hanging from the top.
+
+    The strip is a straight bar from (220, 0) whose lower end is shifted right by
+    ``tip_shift_px``; drawn with OpenCV primitives, independent of the renderer.
+    """
+    width, height = size
+    image = np.full((height, width, 3), 235, np.uint8)
+    if circle:
+        cv2.circle(image, (80, 120), 60, (30, 30, 30), thickness=-1, lineType=cv2.LINE_AA)
+    if strip:
+        end = (round(220 + tip_shift_px), 180)
+        cv2.line(image, (220, 0), end, (50, 50, 50), thickness=4, lineType=cv2.LINE_AA)
+    return image
+
+
+def write_frames(
+    folder: Path, images: list[np.ndarray], *, pattern: str = "frame_{}.png"
+) -> list[Path]:
+    """Write images as numbered PNGs (unpadded numbers, to exercise natural order)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for index, image in enumerate(images):
+        path = folder / pattern.format(index)
+        assert cv2.imwrite(str(path), image)
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture
+def drawn_sequence(tmp_path: Path) -> Path:
+    """Twelve frames, the tip moving right by 3 px a frame, named frame_0..frame_11."""
+    folder = tmp_path / "frames"
+    write_frames(folder, [drawn_scene(3.0 * i) for i in range(12)])
+    return folder
