@@ -229,6 +229,130 @@ def _run_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------------------- synth
+
+
+#: Scene presets, named here so that ``--help`` need not import the renderer
+#: (a test checks them against :data:`metrology.synth.PRESETS`).
+SCENE_PRESETS = ("paper", "large-angle", "sweep")
+
+
+def _register_synth(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "synth",
+        summary="render a scene with exact ground truth",
+        example=(
+            "  ipmc synth paper --out scene\n"
+            "  ipmc synth sweep --out sweep --scale-px-per-mm 8 --seed 3\n"
+            "  ipmc synth large-angle --out big --video\n"
+            "writes frame PNGs (or scene.mp4), truth.csv, centerlines.npz and scene.json\n\n"
+            "presets:\n"
+            "  paper        150 frames at 50 fps, chord angle up to about 8 degrees and back\n"
+            "  large-angle  a time series bending to 270 degrees and back\n"
+            "  sweep        one frame per tip angle, 0 to 300 degrees"
+        ),
+    )
+    parser.add_argument("preset", choices=SCENE_PRESETS, help="what to render")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument(
+        "--video", action="store_true", help="write an MP4 (mp4v) instead of PNG frames"
+    )
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="number of frames (the preset's angle series is resampled)",
+    )
+    parser.add_argument(
+        "--scale-px-per-mm",
+        type=float,
+        default=None,
+        help="sample-plane scale; the image size follows (default 12.5)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace a scene already in --out"
+    )
+    parser.set_defaults(func=_run_synth)
+
+
+def _render(spec, out: Path, *, video: bool, overwrite: bool, description: str):
+    from metrology.synth import write_scene
+
+    with _progress_bar(spec.n_frames, description) as bar:
+        return write_scene(spec, out, video=video, overwrite=overwrite, progress=bar)
+
+
+def _run_synth(args: argparse.Namespace) -> int:
+    from metrology.synth import make_preset
+
+    spec = make_preset(
+        args.preset, n_frames=args.frames, scale_px_per_mm=args.scale_px_per_mm, seed=args.seed
+    )
+    files = _render(
+        spec,
+        args.out,
+        video=args.video,
+        overwrite=args.overwrite,
+        description=f"render {args.preset}",
+    )
+    what = files.video.name if files.video else f"{len(files.frames)} PNG frames"
+    print(
+        f"rendered {spec.n_frames} frames of '{args.preset}' "
+        f"({spec.image_width_px}x{spec.image_height_px} px) into {files.folder}: {what}, "
+        f"{files.truth_csv.name}, {files.centerlines.name}, {files.scene_json.name}"
+    )
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- demo
+
+
+def _register_demo(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "demo",
+        summary="render the 'paper' scene, measure it and compare with the truth",
+        example=(
+            "  ipmc demo\n"
+            "  ipmc demo --out /tmp/demo\n"
+            "prints a table of errors and writes DIR/demo.png (measured over true)"
+        ),
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("ipmc-demo"),
+        help="folder for the scene, the measurements and the plot "
+        "(replaced if it holds an earlier demo)",
+    )
+    parser.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from metrology.demo import run_demo
+
+    with _progress_bar(None, "demo") as bar:
+
+        def step(description: str, total: int | None) -> None:
+            bar.set_description(description)
+            bar.reset(total=total)
+
+        report = run_demo(
+            args.out,
+            command_line=["ipmc", *sys.argv[1:]],
+            on_step=step,
+            on_frame=lambda: bar.update(),
+        )
+    print(report.table)
+    print(
+        f"\nscene: {report.scene_dir}\nmeasurements: {report.measurements_csv}\n"
+        f"plot: {report.plot}"
+    )
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -251,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _register_measure(subparsers)
     _register_compare(subparsers)
+    _register_synth(subparsers)
+    _register_demo(subparsers)
     return parser
 
 

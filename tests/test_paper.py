@@ -134,3 +134,18 @@ def test_acos_rounding_outside_domain_is_flagged():
 def test_bad_parameters_are_rejected(field, value, match):
     with pytest.raises(ValueError, match=match):
         PaperParameters(**{field: value})
+
+
+def test_rendered_paper_scene_equals_the_seed_code_exactly():
+    # Frames from the renderer (anti-aliased, shaded, noisy, with dust and
+    # splashes): the published code and paper mode must agree bit for bit.
+    from metrology.synth import make_preset, render_background, render_frame
+
+    spec = make_preset("paper", n_frames=8)
+    background = render_background(spec)
+    images = [render_frame(spec, i, background=background)[0] for i in range(spec.n_frames)]
+    seed_displacements, seed_angles = seed_measure(images)
+    reference = paper_reference(images[0], parameters=PAPER)
+    results = [measure_paper_frame(image, reference, parameters=PAPER) for image in images]
+    assert [r.displacement_mm for r in results] == seed_displacements
+    assert [r.angle_deg for r in results] == seed_angles
