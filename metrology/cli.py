@@ -116,6 +116,14 @@ def _register_measure(subparsers) -> None:
         help="printed diameter of the reference circle",
     )
     parser.add_argument(
+        "--camera",
+        type=Path,
+        default=None,
+        metavar="camera.yaml",
+        help="camera model from 'ipmc calibrate': frames are undistorted (square pixels) "
+        "before the paper's steps",
+    )
+    parser.add_argument(
         "--reference",
         type=int,
         default=None,
@@ -129,10 +137,10 @@ def _register_measure(subparsers) -> None:
     parser.set_defaults(func=_run_measure)
 
 
-def _open_source(args: argparse.Namespace):
+def _open_source(args: argparse.Namespace, *, crop: bool = True):
     from metrology.frames import open_frames, parse_roi
 
-    roi = parse_roi(args.roi) if args.roi else None
+    roi = parse_roi(args.roi) if args.roi and crop else None
     return open_frames(
         args.source, start=args.start, stop=args.stop, step=args.step, roi=roi, fps=args.fps
     )
@@ -150,8 +158,21 @@ def _run_measure(args: argparse.Namespace) -> int:
         )
     except ValueError as error:
         return _error(str(error))
-    source = _open_source(args)
-    settings = MeasureSettings(mode=args.mode, paper=parameters, reference_index=args.reference)
+    preprocess = None
+    if args.camera is not None:
+        from calibration.model import load_camera_model
+        from metrology.frames import parse_roi
+        from metrology.undistortion import FrameUndistorter
+
+        roi = parse_roi(args.roi) if args.roi else None
+        preprocess = FrameUndistorter(
+            load_camera_model(args.camera), roi=roi, model_path=args.camera
+        )
+    # With a camera model the crop follows the undistortion (the model is for whole frames).
+    source = _open_source(args, crop=args.camera is None)
+    settings = MeasureSettings(
+        mode=args.mode, paper=parameters, reference_index=args.reference, preprocess=preprocess
+    )
     with _progress_bar(len(source) or None, "measure") as bar:
         summary = run_measurement(
             source,
@@ -235,6 +256,8 @@ def _run_compare(args: argparse.Namespace) -> int:
 #: Scene presets, named here so that ``--help`` need not import the renderer
 #: (a test checks them against :data:`metrology.synth.PRESETS`).
 SCENE_PRESETS = ("paper", "large-angle", "sweep")
+#: Calibration-view presets, rendered by :mod:`calibration.synthetic`.
+CALIBRATION_PRESETS = ("calib-checkerboard", "calib-charuco")
 
 
 def _register_synth(subparsers) -> None:
@@ -250,10 +273,15 @@ def _register_synth(subparsers) -> None:
             "presets:\n"
             "  paper        150 frames at 50 fps, chord angle up to about 8 degrees and back\n"
             "  large-angle  a time series bending to 270 degrees and back\n"
-            "  sweep        one frame per tip angle, 0 to 300 degrees"
+            "  sweep        one frame per tip angle, 0 to 300 degrees\n"
+            "  calib-checkerboard, calib-charuco\n"
+            "               board views in well-spread poses through a known distorted\n"
+            "               camera, and the true model (true_camera.yaml)"
         ),
     )
-    parser.add_argument("preset", choices=SCENE_PRESETS, help="what to render")
+    parser.add_argument(
+        "preset", choices=SCENE_PRESETS + CALIBRATION_PRESETS, help="what to render"
+    )
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument(
         "--video", action="store_true", help="write an MP4 (mp4v) instead of PNG frames"
@@ -284,8 +312,27 @@ def _render(spec, out: Path, *, video: bool, overwrite: bool, description: str):
         return write_scene(spec, out, video=video, overwrite=overwrite, progress=bar)
 
 
+def _run_calibration_views(args: argparse.Namespace) -> int:
+    from calibration.synthetic import write_synthetic_calibration_set
+
+    kind = args.preset.removeprefix("calib-")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        return _error(f"{out}: the folder exists and is not empty; pass --overwrite")
+    options = {"seed": args.seed}
+    if args.frames is not None:
+        options["n_views"] = args.frames
+    model_path = write_synthetic_calibration_set(kind, out, **options)
+    n_views = len(list(out.glob("view_*.png")))
+    print(f"rendered {n_views} {kind} views into {out}; true model: {model_path}")
+    return EXIT_OK
+
+
 def _run_synth(args: argparse.Namespace) -> int:
     from metrology.synth import make_preset
+
+    if args.preset in CALIBRATION_PRESETS:
+        return _run_calibration_views(args)
 
     spec = make_preset(
         args.preset, n_frames=args.frames, scale_px_per_mm=args.scale_px_per_mm, seed=args.seed
@@ -377,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     _register_compare(subparsers)
     _register_synth(subparsers)
     _register_demo(subparsers)
+    from calibration.cli import register as register_calibration
+
+    register_calibration(subparsers)
     return parser
 
 

@@ -1,4 +1,9 @@
-"""The demo: render the ``paper`` scene, measure it, compare with the exact truth."""
+"""The demo: render the ``paper`` scene, calibrate its camera, measure, compare with the truth.
+
+The scene is measured twice in ``paper`` mode, on the frames as rendered and on
+frames undistorted with the camera model calibrated from rendered ChArUco
+views of the same camera.
+"""
 
 from __future__ import annotations
 
@@ -44,11 +49,11 @@ class DemoReport:
 
 def format_error_table(rows: dict[str, ComparisonStats], *, title: str) -> str:
     """A fixed-width table of N, MAE, RMSE and max |error| per quantity."""
-    header = f"{'quantity':<34}{'N':>5}{'MAE':>11}{'RMSE':>11}{'max|err|':>11}"
+    header = f"{'quantity':<38}{'N':>5}{'MAE':>11}{'RMSE':>11}{'max|err|':>11}"
     lines = [title, header, "-" * len(header)]
     for name, stats in rows.items():
         lines.append(
-            f"{name:<34}{stats.n:>5}{stats.mae:>11.4f}{stats.rmse:>11.4f}"
+            f"{name:<38}{stats.n:>5}{stats.mae:>11.4f}{stats.rmse:>11.4f}"
             f"{stats.max_abs_error:>11.4f}"
         )
     return "\n".join(lines)
@@ -107,48 +112,94 @@ def run_demo(
     step("render scene", spec.n_frames)
     scene = write_scene(spec, out / "scene", progress=lambda done, total: tick())
 
-    source = open_frames(scene.folder, fps=spec.fps)
-    step("measure (paper mode)", len(source))
-    summary = run_measurement(
-        source,
-        out / "paper",
-        MeasureSettings(mode="paper"),
-        command_line=command_line,
-        progress=lambda row: tick(),
-    )
-    measurements_csv = summary.out_dir / "measurements.csv"
+    step("calibrate the scene's camera", None)
+    camera_path = calibrate_scene_camera(spec, out / "calibration")
 
     truth = read_truth_csv(scene.truth_csv)
-    measured = _read_columns(measurements_csv)
+    time_s = np.asarray(truth["time_s"], float)
     pairs = {
         "tip displacement (mm)": ("displacement_mm", "paper_displacement_mm"),
         "chord angle gamma (deg)": ("chord_angle_deg", "paper_angle_deg"),
     }
-    stats = {
-        name: compare_series(np.asarray(truth[true_key], float), measured[measured_key])
-        for name, (true_key, measured_key) in pairs.items()
-    }
-    time_s = np.asarray(truth["time_s"], float)
+    stats: dict[str, ComparisonStats] = {}
+    runs = {}
+    for label, camera in (("paper", None), ("paper+camera", camera_path)):
+        source = open_frames(scene.folder, fps=spec.fps)
+        step(f"measure ({label})", len(source))
+        preprocess = None
+        if camera is not None:
+            from calibration.model import load_camera_model
+            from metrology.undistortion import FrameUndistorter
+
+            preprocess = FrameUndistorter(load_camera_model(camera), model_path=camera)
+        runs[label] = run_measurement(
+            source,
+            out / label,
+            MeasureSettings(mode="paper", preprocess=preprocess),
+            command_line=command_line,
+            progress=lambda row: tick(),
+        )
+        measured = _read_columns(runs[label].out_dir / "measurements.csv")
+        for name, (true_key, measured_key) in pairs.items():
+            stats[f"{name} {label}"] = compare_series(
+                np.asarray(truth[true_key], float), measured[measured_key]
+            )
+        if camera is None:
+            plot_pairs = [
+                SeriesPair(name, time_s, np.asarray(truth[t], float), measured[m])
+                for name, (t, m) in pairs.items()
+            ]
+    summary = runs["paper"]
+    measurements_csv = summary.out_dir / "measurements.csv"
     plot = plot_measured_over_true(
-        [
-            SeriesPair(name, time_s, np.asarray(truth[true_key], float), measured[measured_key])
-            for name, (true_key, measured_key) in pairs.items()
-        ],
+        plot_pairs,
         out / "demo.png",
         title="paper mode on the rendered 'paper' scene",
         measured_label="paper mode",
     )
+    true_scale = spec.fx_px / spec.distance_mm
     table = format_error_table(
         stats,
         title=(
-            f"paper mode against exact ground truth, {summary.n_frames} frames "
-            f"({summary.status_counts.get('ok', 0)} ok), scale found "
+            f"paper mode against exact ground truth, {summary.n_frames} frames; scale found "
             f"{summary.reference.scale_px_per_mm:.4f} px/mm "
-            f"(true at the strip: {spec.fx_px / spec.distance_mm:.4f})"
+            f"({runs['paper+camera'].reference.scale_px_per_mm:.4f} with the camera model), "
+            f"true at the strip {true_scale:.4f}"
         ),
     )
     (out / "errors.txt").write_text(table + "\n")
     return DemoReport(table, stats, scene.folder, summary.out_dir, measurements_csv, plot)
+
+
+def calibrate_scene_camera(spec, folder: Path, *, n_views: int = 20) -> Path:
+    """Render ChArUco views through the scene's camera, calibrate it, save the model.
+
+    Returns the path of the model (``camera.yaml``).
+    """
+    from calibration.boards import load_board_spec
+    from calibration.model import CameraModel
+    from calibration.solve import calibrate_images
+    from calibration.synthetic import write_synthetic_calibration_set
+
+    camera_matrix = np.array(
+        [[spec.fx_px, 0.0, spec.cx_px], [0.0, spec.fy_px, spec.cy_px], [0.0, 0.0, 1.0]]
+    )
+    distortion = np.zeros(5)
+    distortion[: len(spec.dist_coeffs)] = spec.dist_coeffs
+    true_camera = CameraModel(
+        image_width=spec.image_width_px,
+        image_height=spec.image_height_px,
+        camera_matrix=camera_matrix,
+        distortion_coefficients=distortion,
+        lens_model="opencv5",
+        backend="synthetic",
+    )
+    write_synthetic_calibration_set("charuco", folder, camera=true_camera, n_views=n_views)
+    board = load_board_spec(folder / "board.yaml")
+    result = calibrate_images(sorted(folder.glob("view_*.png")), board)
+    model_path = folder / "camera.yaml"
+    result.model.save_yaml(model_path)
+    return model_path
 
 
 def _read_columns(path: Path) -> dict[str, np.ndarray]:

@@ -88,10 +88,16 @@ class MeasureSettings:
             "mode": self.mode,
             "paper": asdict(self.paper),
             "reference_index": self.reference_index,
-            "preprocess": None
-            if self.preprocess is None
-            else getattr(self.preprocess, "__name__", type(self.preprocess).__name__),
+            "preprocess": _describe(self.preprocess),
         }
+
+
+def _describe(preprocess: Callable[[np.ndarray], np.ndarray] | None) -> Any:
+    if preprocess is None:
+        return None
+    if hasattr(preprocess, "record"):
+        return preprocess.record()
+    return getattr(preprocess, "__name__", type(preprocess).__name__)
 
 
 @dataclass(frozen=True)

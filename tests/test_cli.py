@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import pytest
 
@@ -22,7 +23,7 @@ def test_every_command_has_help_with_an_example(capsys, command):
         main([command, "--help"])
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
-    assert "example:" in text and f"ipmc {command}" in text
+    assert re.search(r"examples?:", text) and f"ipmc {command}" in text
 
 
 def test_top_level_help_lists_commands(capsys):
@@ -65,7 +66,8 @@ def test_demo_prints_the_error_table_and_writes_the_plot(capsys, tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out)]) == 0
     stdout = capsys.readouterr().out
-    assert "tip displacement (mm)" in stdout and "chord angle gamma (deg)" in stdout
+    assert "tip displacement (mm) paper+camera" in stdout
+    assert "chord angle gamma (deg) paper" in stdout
     assert (out / "demo.png").stat().st_size > 10_000
     rows = stdout.splitlines()
     displacement = next(r for r in rows if r.startswith("tip displacement"))
@@ -86,3 +88,13 @@ def test_demo_prints_the_error_table_and_writes_the_plot(capsys, tmp_path):
     (foreign / "keep.txt").write_text("x")
     assert main(["demo", "--out", str(foreign)]) == 2
     assert (foreign / "keep.txt").exists()
+
+
+def test_synth_calibration_views_calibrate_through_the_cli(capsys, tmp_path):
+    out = tmp_path / "views"
+    assert main(["synth", "calib-checkerboard", "--out", str(out), "--frames", "8"]) == 0
+    assert len(list(out.glob("view_*.png"))) == 8
+    assert (out / "true_camera.yaml").is_file()
+    assert "8 checkerboard views" in capsys.readouterr().out
+    assert main(["synth", "calib-checkerboard", "--out", str(out), "--frames", "8"]) == 2
+    assert "--overwrite" in capsys.readouterr().err

@@ -180,3 +180,60 @@ def test_compare_bad_column_is_one_line(capsys, tmp_path):
         capsys, "compare", tmp_path / "a.csv", tmp_path / "a.csv", "--column", "y"
     )
     assert code == 2 and "no column 'y' (columns: frame, x)" in stderr
+
+
+def _camera_file(tmp_path: Path, size: tuple[int, int], k1: float = 0.0) -> Path:
+    import numpy as np
+
+    from calibration.model import CameraModel
+
+    width, height = size
+    model = CameraModel(
+        image_width=width,
+        image_height=height,
+        camera_matrix=np.array(
+            [[400.0, 0, (width - 1) / 2], [0, 400.0, (height - 1) / 2], [0, 0, 1]]
+        ),
+        distortion_coefficients=np.array([k1, 0, 0, 0, 0]),
+        lens_model="opencv5",
+        backend="synthetic",
+    )
+    path = tmp_path / "camera.yaml"
+    model.save_yaml(path)
+    return path
+
+
+def test_camera_without_distortion_changes_nothing(capsys, drawn_sequence, tmp_path):
+    camera = _camera_file(tmp_path, (320, 240))
+    plain, corrected = tmp_path / "plain", tmp_path / "corrected"
+    assert run(capsys, "measure", drawn_sequence, "--out", plain)[0] == 0
+    code, _, stderr = run(
+        capsys, "measure", drawn_sequence, "--out", corrected, "--camera", camera
+    )
+    assert code == 0, stderr
+    # An identity undistortion remaps every pixel onto itself (bilinear weights 1, 0).
+    assert read_rows(plain) == read_rows(corrected)
+    record = json.loads((corrected / "run.json").read_text())
+    assert record["settings"]["preprocess"]["camera_model"] == str(camera)
+
+
+def test_camera_of_another_size_is_a_clear_error(capsys, drawn_sequence, tmp_path):
+    camera = _camera_file(tmp_path, (640, 480))
+    code, _, stderr = run(
+        capsys, "measure", drawn_sequence, "--out", tmp_path / "out", "--camera", camera
+    )
+    assert code == 2
+    assert "640x480" in stderr and "320x240" in stderr and "Traceback" not in stderr
+
+
+def test_missing_camera_file(capsys, drawn_sequence, tmp_path):
+    code, _, stderr = run(
+        capsys,
+        "measure",
+        drawn_sequence,
+        "--out",
+        tmp_path / "out",
+        "--camera",
+        tmp_path / "nope.yaml",
+    )
+    assert code == 2 and "nope.yaml" in stderr
