@@ -89,6 +89,8 @@ def _register_measure(subparsers) -> None:
         example=(
             "  ipmc measure clip.mp4 --out results/sample01\n"
             "  ipmc measure 'frames/*.png' --out results/s02 --fps 50 --roi 100,0,900,700\n"
+            "  ipmc measure clip.mp4 --out results/s03 --mode both --camera camera.yaml \\\n"
+            "      --circle-offset-mm 4 --camera-distance-mm 200 --circle-tolerance-mm 0.05\n"
             "writes results/sample01/measurements.csv (one row per frame) and run.json"
         ),
     )
@@ -96,15 +98,17 @@ def _register_measure(subparsers) -> None:
     parser.add_argument("--out", required=True, type=Path, help="results folder")
     parser.add_argument(
         "--mode",
-        choices=["paper"],
+        choices=["paper", "full", "both"],
         default="paper",
-        help="measurement method: 'paper' is the published method, exactly",
+        help="'paper' is the published method, exactly; 'full' measures the whole shape "
+        "(any angle) with uncertainties; 'both' writes both side by side",
     )
     parser.add_argument(
         "--threshold",
         type=float,
-        default=120.0,
-        help="grey level; darker pixels are the strip and the circle",
+        default=None,
+        help="grey level; darker pixels are the strip and the circle (default: 120 in paper "
+        "mode, the paper's; Otsu's automatic threshold of the reference frame in full mode)",
     )
     parser.add_argument(
         "--blur", type=int, default=5, help="side of the Gaussian blur kernel in pixels (odd)"
@@ -133,6 +137,57 @@ def _register_measure(subparsers) -> None:
     parser.add_argument(
         "--overwrite", action="store_true", help="replace an existing results folder"
     )
+    full = parser.add_argument_group("full mode: scale, parallax and uncertainty")
+    full.add_argument(
+        "--circle-tolerance-mm",
+        type=float,
+        default=0.0,
+        help="standard uncertainty of the printed circle's diameter",
+    )
+    full.add_argument(
+        "--circle-offset-mm",
+        type=float,
+        default=None,
+        metavar="DZ",
+        help="distance of the circle's plane behind the strip (parallax)",
+    )
+    full.add_argument(
+        "--camera-distance-mm",
+        type=float,
+        default=None,
+        metavar="Z",
+        help="camera to strip distance (parallax; needs --circle-offset-mm)",
+    )
+    full.add_argument(
+        "--u-circle-offset-mm", type=float, default=0.0, help="standard uncertainty of DZ"
+    )
+    full.add_argument(
+        "--u-camera-distance-mm", type=float, default=0.0, help="standard uncertainty of Z"
+    )
+    full.add_argument(
+        "--scale-px-per-mm",
+        type=float,
+        default=None,
+        help="use this sample-plane scale instead of the circle",
+    )
+    full.add_argument(
+        "--u-scale-px-per-mm",
+        type=float,
+        default=0.0,
+        help="standard uncertainty of --scale-px-per-mm",
+    )
+    full.add_argument(
+        "--clamp",
+        default=None,
+        metavar="U,V",
+        help="clamp point in pixels, when the strip does not enter through the top edge",
+    )
+    full.add_argument(
+        "--blur-sigma-px",
+        type=float,
+        default=1.0,
+        help="expected optics blur (sizes the sub-pixel windows)",
+    )
     _add_frame_selection(parser)
     parser.set_defaults(func=_run_measure)
 
@@ -146,32 +201,67 @@ def _open_source(args: argparse.Namespace, *, crop: bool = True):
     )
 
 
+def _parse_point(text: str, option: str) -> tuple[float, float]:
+    from metrology.errors import MetrologyError
+
+    try:
+        u, v = (float(part) for part in text.split(","))
+    except ValueError:
+        raise MetrologyError(f"{option} {text!r}: expected two numbers U,V in pixels") from None
+    return u, v
+
+
 def _run_measure(args: argparse.Namespace) -> int:
+    from metrology.frames import parse_roi
+    from metrology.full import FullParameters
     from metrology.paper import PaperParameters
     from metrology.pipeline import MeasureSettings, run_measurement
 
     try:
         parameters = PaperParameters(
-            threshold=args.threshold,
+            threshold=120.0 if args.threshold is None else args.threshold,
             blur_kernel_px=args.blur,
             circle_diameter_mm=args.circle_diameter_mm,
         )
     except ValueError as error:
         return _error(str(error))
-    preprocess = None
+    roi = parse_roi(args.roi) if args.roi else None
+    camera = None
     if args.camera is not None:
         from calibration.model import load_camera_model
-        from metrology.frames import parse_roi
+
+        camera = load_camera_model(args.camera)
+    # Paper mode undistorts whole frames, so the crop must follow the undistortion;
+    # full mode undistorts points, shifted back by the crop's origin.
+    crop_in_source = camera is None or args.mode == "full"
+    offset = (roi.x, roi.y) if roi is not None and crop_in_source else (0, 0)
+    full = FullParameters(
+        threshold=args.threshold,
+        circle_diameter_mm=args.circle_diameter_mm,
+        circle_tolerance_mm=args.circle_tolerance_mm,
+        circle_offset_mm=args.circle_offset_mm,
+        camera_distance_mm=args.camera_distance_mm,
+        u_circle_offset_mm=args.u_circle_offset_mm,
+        u_camera_distance_mm=args.u_camera_distance_mm,
+        scale_px_per_mm=args.scale_px_per_mm,
+        u_scale_px_per_mm=args.u_scale_px_per_mm,
+        clamp_px=None if args.clamp is None else _parse_point(args.clamp, "--clamp"),
+        blur_sigma_px=args.blur_sigma_px,
+        crop_origin_px=offset,
+    )
+    preprocess = None
+    if camera is not None and args.mode != "full":
         from metrology.undistortion import FrameUndistorter
 
-        roi = parse_roi(args.roi) if args.roi else None
-        preprocess = FrameUndistorter(
-            load_camera_model(args.camera), roi=roi, model_path=args.camera
-        )
-    # With a camera model the crop follows the undistortion (the model is for whole frames).
-    source = _open_source(args, crop=args.camera is None)
+        preprocess = FrameUndistorter(camera, roi=roi, model_path=args.camera)
+    source = _open_source(args, crop=crop_in_source)
     settings = MeasureSettings(
-        mode=args.mode, paper=parameters, reference_index=args.reference, preprocess=preprocess
+        mode=args.mode,
+        paper=parameters,
+        full=full,
+        camera=camera,
+        reference_index=args.reference,
+        preprocess=preprocess,
     )
     with _progress_bar(len(source) or None, "measure") as bar:
         summary = run_measurement(
@@ -179,18 +269,20 @@ def _run_measure(args: argparse.Namespace) -> int:
             args.out,
             settings,
             overwrite=args.overwrite,
-            command_line=["ipmc", *sys.argv[1:]],
-            progress=lambda row: bar.update(),
+            command_line=args.command_line,
+            progress=lambda measured: bar.update(),
         )
     flagged = summary.n_frames - summary.status_counts.get("ok", 0)
     counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
     print(
-        f"measured {summary.n_frames} frames ({counts}); scale "
-        f"{summary.reference.scale_px_per_mm:.4f} px/mm"
+        f"measured {summary.n_frames} frames ({counts}); scale {summary.scale_px_per_mm:.4f} px/mm"
     )
     if flagged:
         print(f"{flagged} flagged frame(s): see the status and message columns")
-    print(f"wrote {summary.out_dir / 'measurements.csv'} and {summary.out_dir / 'run.json'}")
+    written = ["measurements.csv", "run.json"]
+    if settings.uses_full:
+        written += ["curvature.csv", "centerlines.csv"]
+    print(f"wrote {', '.join(written)} in {summary.out_dir}")
     return EXIT_OK
 
 
@@ -388,7 +480,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
         report = run_demo(
             args.out,
-            command_line=["ipmc", *sys.argv[1:]],
+            command_line=args.command_line,
             on_step=step,
             on_frame=lambda: bar.update(),
         )
@@ -449,8 +541,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     Errors in the input (missing files, unreadable sources, unusable reference
     frames, ...) print one line on standard error and return 2.
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = ["ipmc", *argv]
     try:
         return int(args.func(args) or EXIT_OK)
     except _known_errors() as error:

@@ -23,34 +23,55 @@ import numpy as np
 from metrology import __version__
 from metrology.errors import FrameSourceError, MetrologyError, ReferenceFrameError
 from metrology.frames import Frame, FrameSource
+from metrology.full import (
+    FULL_QUANTITIES,
+    FullParameters,
+    FullReference,
+    FullResult,
+    full_reference,
+    measure_full_frame,
+    tip_path_step,
+)
 from metrology.paper import PaperParameters, PaperReference, measure_paper_frame, paper_reference
 from metrology.results import CsvRowWriter, prepare_output_folder, write_json
 
 __all__ = [
     "MEASUREMENT_COLUMNS",
     "MODES",
-    "FrameRow",
     "MeasureSettings",
+    "MeasuredFrame",
+    "References",
     "RunSummary",
+    "columns_for",
     "measure_frames",
     "run_measurement",
 ]
 
-#: Measurement modes implemented.
-MODES = ("paper",)
+#: Measurement modes: the paper's method, the full shape, or both side by side.
+MODES = ("paper", "full", "both")
 
-#: Columns of ``measurements.csv``, in order.
-MEASUREMENT_COLUMNS = (
-    "frame",
-    "file",
-    "time_s",
-    "status",
-    "message",
-    "paper_displacement_mm",
-    "paper_angle_deg",
-    "paper_tip_u_px",
-    "paper_tip_v_px",
-)
+_FRAME_COLUMNS = ("frame", "file", "time_s", "status", "message")
+_PAPER_COLUMNS = ("paper_displacement_mm", "paper_angle_deg", "paper_tip_u_px", "paper_tip_v_px")
+
+
+def _full_columns() -> tuple[str, ...]:
+    columns: list[str] = []
+    for name in FULL_QUANTITIES:
+        columns += [name, f"{name}_u"]
+    return (*columns, "tip_u_px", "tip_v_px", "strip_fragments")
+
+
+def columns_for(mode: str) -> tuple[str, ...]:
+    """Columns of ``measurements.csv`` in a mode, in order."""
+    if mode == "paper":
+        return _FRAME_COLUMNS + _PAPER_COLUMNS
+    if mode == "full":
+        return _FRAME_COLUMNS + _full_columns()
+    return (*_FRAME_COLUMNS, "paper_status", "full_status", *_PAPER_COLUMNS, *_full_columns())
+
+
+#: Columns of ``measurements.csv`` in ``paper`` mode.
+MEASUREMENT_COLUMNS = columns_for("paper")
 
 #: Status of a frame that could not be decoded.
 UNREADABLE = "unreadable"
@@ -62,19 +83,25 @@ class MeasureSettings:
 
     Attributes
     ----------
-    mode : {'paper'}
+    mode : {'paper', 'full', 'both'}
         Measurement mode.
     paper : PaperParameters
         Threshold, blur and circle diameter of the paper's method.
+    full : FullParameters
+        Options of ``full`` mode.
+    camera : calibration.model.CameraModel or None
+        Lens model for ``full`` mode: the measured points are undistorted.
     reference_index : int or None
         Source index of the reference frame; None takes the first selected frame.
     preprocess : callable or None
-        Applied to every decoded image before it is measured (e.g. lens
-        undistortion); None measures frames as decoded.
+        Applied to every decoded image before ``paper`` mode measures it (e.g.
+        lens undistortion); None measures frames as decoded.
     """
 
     mode: str = "paper"
     paper: PaperParameters = field(default_factory=PaperParameters)
+    full: FullParameters = field(default_factory=FullParameters)
+    camera: Any = None
     reference_index: int | None = None
     preprocess: Callable[[np.ndarray], np.ndarray] | None = None
 
@@ -82,14 +109,37 @@ class MeasureSettings:
         if self.mode not in MODES:
             raise MetrologyError(f"mode {self.mode!r}: expected one of {', '.join(MODES)}")
 
+    @property
+    def uses_paper(self) -> bool:
+        return self.mode in ("paper", "both")
+
+    @property
+    def uses_full(self) -> bool:
+        return self.mode in ("full", "both")
+
     def as_record(self) -> dict[str, Any]:
         """The settings as JSON-ready data."""
-        return {
-            "mode": self.mode,
-            "paper": asdict(self.paper),
-            "reference_index": self.reference_index,
-            "preprocess": _describe(self.preprocess),
-        }
+        record: dict[str, Any] = {"mode": self.mode, "reference_index": self.reference_index}
+        if self.uses_paper:
+            record["paper"] = asdict(self.paper)
+            record["paper_preprocess"] = _describe(self.preprocess)
+        if self.uses_full:
+            record["full"] = asdict(self.full)
+            record["full_threshold_method"] = (
+                "user" if self.full.threshold is not None else "otsu (reference frame)"
+            )
+            record["camera"] = (
+                None
+                if self.camera is None
+                else {
+                    "backend": self.camera.backend,
+                    "lens_model": self.camera.lens_model,
+                    "rms_reprojection_error_px": self.camera.rms_reprojection_error_px,
+                    "image_size": [self.camera.image_width, self.camera.image_height],
+                    "used_for": "undistorting the measured points",
+                }
+            )
+        return record
 
 
 def _describe(preprocess: Callable[[np.ndarray], np.ndarray] | None) -> Any:
@@ -101,41 +151,12 @@ def _describe(preprocess: Callable[[np.ndarray], np.ndarray] | None) -> Any:
 
 
 @dataclass(frozen=True)
-class FrameRow:
-    """One row of ``measurements.csv``.
+class References:
+    """What the reference frame fixed, per mode."""
 
-    Attributes
-    ----------
-    frame : int
-        Source index of the frame.
-    file : str
-        File name, or video name and index.
-    time_s : float or None
-        Frame time.
-    status : str
-        ``"ok"``, ``"unreadable"`` or a status of the method (see
-        :class:`~metrology.paper.PaperResult`).
-    message : str
-        Why the frame is flagged; empty for ``"ok"``.
-    paper_displacement_mm, paper_angle_deg : float
-        The paper's tip displacement and angle gamma (NaN when missing).
-    paper_tip_u_px, paper_tip_v_px : int or None
-        The paper's tip point A.
-    """
-
-    frame: int
-    file: str
-    time_s: float | None
-    status: str
-    message: str
-    paper_displacement_mm: float = float("nan")
-    paper_angle_deg: float = float("nan")
-    paper_tip_u_px: int | None = None
-    paper_tip_v_px: int | None = None
-
-    def as_row(self) -> dict[str, Any]:
-        """The row as a dictionary keyed by :data:`MEASUREMENT_COLUMNS`."""
-        return asdict(self)
+    frame: Frame
+    paper: PaperReference | None
+    full: FullReference | None
 
 
 def _image_of(frame: Frame, settings: MeasureSettings) -> np.ndarray | None:
@@ -144,10 +165,8 @@ def _image_of(frame: Frame, settings: MeasureSettings) -> np.ndarray | None:
     return settings.preprocess(frame.image)
 
 
-def measure_reference(
-    source: FrameSource, settings: MeasureSettings
-) -> tuple[Frame, PaperReference]:
-    """Read and measure the reference frame.
+def measure_reference(source: FrameSource, settings: MeasureSettings) -> References:
+    """Read and measure the reference frame for every active mode.
 
     Raises
     ------
@@ -161,48 +180,128 @@ def measure_reference(
     else:
         frame = source.read(settings.reference_index)
     label = f"reference frame {frame.index} ({frame.name})"
-    image = _image_of(frame, settings)
-    if image is None:
+    if frame.image is None:
         raise ReferenceFrameError(f"{label}: {frame.error}")
-    return frame, paper_reference(image, parameters=settings.paper, frame_name=label)
+    paper = full = None
+    if settings.uses_paper:
+        paper = paper_reference(
+            _image_of(frame, settings), parameters=settings.paper, frame_name=label
+        )
+    if settings.uses_full:
+        try:
+            full = full_reference(
+                frame.image, parameters=settings.full, camera=settings.camera, frame_name=label
+            )
+        except ReferenceFrameError:
+            raise
+        except MetrologyError as error:
+            raise ReferenceFrameError(str(error)) from None
+    return References(frame, paper, full)
+
+
+@dataclass
+class _TipPath:
+    """Running tip path through the frames measured so far."""
+
+    tip: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    length_mm: float = 0.0
+    variance_mm2: float = 0.0
+
+    def advance(self, tip: np.ndarray, cov: np.ndarray) -> tuple[float, float]:
+        if self.tip is not None:
+            step, variance = tip_path_step(self.tip, self.cov, tip, cov)
+            self.length_mm += step
+            self.variance_mm2 += variance
+        self.tip, self.cov = tip, cov
+        return self.length_mm, float(np.sqrt(self.variance_mm2))
+
+
+@dataclass(frozen=True)
+class MeasuredFrame:
+    """One measured frame: the CSV row and, in ``full`` mode, its shape."""
+
+    row: dict[str, Any]
+    full: FullResult | None = None
+
+    @property
+    def status(self) -> str:
+        return self.row["status"]
 
 
 def measure_frames(
-    source: FrameSource, reference: PaperReference, settings: MeasureSettings
-) -> Iterator[FrameRow]:
+    source: FrameSource, references: References, settings: MeasureSettings
+) -> Iterator[MeasuredFrame]:
     """Measure every selected frame; one row each, bad frames flagged.
 
     Parameters
     ----------
     source : FrameSource
         The frames.
-    reference : PaperReference
+    references : References
         From :func:`measure_reference`.
     settings : MeasureSettings
         Mode and parameters.
 
     Yields
     ------
-    FrameRow
+    MeasuredFrame
     """
+    path = _TipPath()
+    reference_scale = references.full.scale if references.full is not None else None
     for frame in source:
-        image = _image_of(frame, settings)
-        if image is None:
-            yield FrameRow(frame.index, frame.name, frame.time_s, UNREADABLE, frame.error or "")
+        row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
+        if frame.image is None:
+            row.update(status=UNREADABLE, message=frame.error or "")
+            if settings.mode == "both":
+                row.update(paper_status=UNREADABLE, full_status=UNREADABLE)
+            yield MeasuredFrame(row)
             continue
-        result = measure_paper_frame(image, reference, parameters=settings.paper)
-        tip_u, tip_v = result.tip_px if result.tip_px is not None else (None, None)
-        yield FrameRow(
-            frame=frame.index,
-            file=frame.name,
-            time_s=frame.time_s,
-            status=result.status,
-            message=result.message,
-            paper_displacement_mm=result.displacement_mm,
-            paper_angle_deg=result.angle_deg,
-            paper_tip_u_px=tip_u,
-            paper_tip_v_px=tip_v,
-        )
+        statuses, messages = [], []
+        full_result = None
+        if settings.uses_paper:
+            result = measure_paper_frame(
+                _image_of(frame, settings), references.paper, parameters=settings.paper
+            )
+            tip_u, tip_v = result.tip_px if result.tip_px is not None else (None, None)
+            row.update(
+                paper_displacement_mm=result.displacement_mm,
+                paper_angle_deg=result.angle_deg,
+                paper_tip_u_px=tip_u,
+                paper_tip_v_px=tip_v,
+            )
+            statuses.append(result.status)
+            if result.message:
+                messages.append(f"paper: {result.message}")
+            if settings.mode == "both":
+                row["paper_status"] = result.status
+        if settings.uses_full:
+            full_result = measure_full_frame(
+                frame.image, references.full, parameters=settings.full
+            )
+            values = dict(full_result.values)
+            if full_result.tip_mm is not None:
+                length, u_length = path.advance(full_result.tip_mm, full_result.tip_cov_mm2)
+                rel = reference_scale.u_scale_px_per_mm / reference_scale.scale_px_per_mm
+                values["tip_path_mm"] = length
+                values["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))
+                values["tip_u_px"], values["tip_v_px"] = (
+                    float(v) for v in full_result.centerline.tip_px
+                )
+            values["strip_fragments"] = full_result.n_fragments
+            row.update(values)
+            statuses.append(full_result.status)
+            if full_result.message:
+                messages.append(
+                    full_result.message
+                    if settings.mode == "full"
+                    else f"full: {full_result.message}"
+                )
+            if settings.mode == "both":
+                row["full_status"] = full_result.status
+        row["status"] = next((status for status in statuses if status != "ok"), "ok")
+        row["message"] = "; ".join(messages)
+        yield MeasuredFrame(row, full_result)
 
 
 @dataclass(frozen=True)
@@ -217,8 +316,8 @@ class RunSummary:
         Rows written.
     status_counts : dict of str to int
         Rows per status.
-    reference : PaperReference
-        The reference frame's measurement.
+    references : References
+        What the reference frame fixed.
     state : {'complete', 'interrupted'}
         Whether every selected frame was measured.
     """
@@ -226,8 +325,20 @@ class RunSummary:
     out_dir: Path
     n_frames: int
     status_counts: dict[str, int]
-    reference: PaperReference
+    references: References
     state: str
+
+    @property
+    def reference(self) -> PaperReference | None:
+        """The paper mode's reference (None in ``full`` mode)."""
+        return self.references.paper
+
+    @property
+    def scale_px_per_mm(self) -> float:
+        """The scale used: ``full`` mode's when it ran, else the paper's."""
+        if self.references.full is not None:
+            return self.references.full.scale.scale_px_per_mm
+        return self.references.paper.scale_px_per_mm
 
 
 def _source_record(source: FrameSource) -> dict[str, Any]:
@@ -244,6 +355,69 @@ def _source_record(source: FrameSource) -> dict[str, Any]:
     }
 
 
+def _scale_record(references: References, settings: MeasureSettings) -> dict[str, Any]:
+    record: dict[str, Any] = {}
+    if references.paper is not None:
+        record["paper"] = {
+            "method": "circle extreme points (the paper's)",
+            "scale_px_per_mm": references.paper.scale_px_per_mm,
+            "circle_diameter_px": references.paper.circle_diameter_px,
+            "circle_diameter_mm": settings.paper.circle_diameter_mm,
+            "parallax_corrected": False,
+            "lens_corrected": settings.preprocess is not None,
+        }
+    if references.full is not None:
+        scale = references.full.scale
+        record["full"] = {
+            "method": (
+                "sub-pixel ellipse fit of the circle"
+                if scale.source == "circle"
+                else "given with --scale-px-per-mm"
+            ),
+            **scale.to_row(),
+            "budget_px_per_mm": dict(scale.budget),
+            "lens_corrected": settings.camera is not None,
+        }
+    return record
+
+
+#: Columns of ``curvature.csv`` (one row per frame and arc-length sample).
+CURVATURE_COLUMNS = ("frame", "s_mm", "s_fraction", "kappa_per_mm")
+#: Columns of ``centerlines.csv`` (the fitted centerline, 101 samples per frame).
+CENTERLINE_COLUMNS = ("frame", "s_mm", "x_mm", "y_mm", "phi_deg", "kappa_per_mm")
+_CENTERLINE_SAMPLES = 101
+
+
+def _shape_rows(frame: int, shape, reference: FullReference, n_curvature: int):
+    s, kappa = shape.resample(n_curvature)
+    curvature = [
+        {
+            "frame": frame,
+            "s_mm": float(si),
+            "s_fraction": float(si / shape.length_mm),
+            "kappa_per_mm": float(ki),
+        }
+        for si, ki in zip(s, kappa, strict=True)
+    ]
+    grid = np.linspace(0.0, shape.length_mm, _CENTERLINE_SAMPLES)
+    x = np.interp(grid, shape.s_mm, shape.x_mm)
+    y = np.interp(grid, shape.s_mm, shape.y_mm)
+    phi = np.degrees(np.interp(grid, shape.s_mm, shape.phi_rad) - reference.phi0_rad)
+    k = np.interp(grid, shape.s_mm, shape.kappa_per_mm)
+    centerline = [
+        {
+            "frame": frame,
+            "s_mm": float(a),
+            "x_mm": float(b),
+            "y_mm": float(c),
+            "phi_deg": float(d),
+            "kappa_per_mm": float(e),
+        }
+        for a, b, c, d, e in zip(grid, x, y, phi, k, strict=True)
+    ]
+    return curvature, centerline
+
+
 def run_measurement(
     source: FrameSource,
     out_dir: Path,
@@ -251,14 +425,17 @@ def run_measurement(
     *,
     overwrite: bool = False,
     command_line: list[str] | None = None,
-    progress: Callable[[FrameRow], None] | None = None,
+    progress: Callable[[MeasuredFrame], None] | None = None,
 ) -> RunSummary:
     """Measure a source into a results folder.
 
     Writes ``measurements.csv`` (one row per selected frame, flushed as it is
-    measured) and ``run.json`` (version, command line, parameters, the scale,
-    counts per status). ``run.json`` is written before the first frame with
-    ``state: running`` and rewritten at the end, also when interrupted.
+    measured) and ``run.json`` (version, command line, parameters, the scale
+    and its uncertainty budget, counts per status); in ``full`` and ``both``
+    modes also ``curvature.csv`` (kappa at equally spaced arc lengths) and
+    ``centerlines.csv`` (the fitted centerline of every frame). ``run.json`` is
+    written before the first frame with ``state: running`` and rewritten at
+    the end, also when interrupted.
 
     Parameters
     ----------
@@ -273,7 +450,7 @@ def run_measurement(
     command_line : list of str, optional
         Recorded in ``run.json``; defaults to ``sys.argv``.
     progress : callable, optional
-        Called with each row after it is written.
+        Called with each measured frame after its row is written.
 
     Returns
     -------
@@ -287,7 +464,7 @@ def run_measurement(
         The folder holds results and ``overwrite`` is False.
     """
     out_dir = Path(out_dir)
-    reference_frame, reference = measure_reference(source, settings)
+    references = measure_reference(source, settings)
     prepare_output_folder(out_dir, overwrite=overwrite, marker="run.json")
     started = datetime.now(UTC)
     record: dict[str, Any] = {
@@ -298,35 +475,51 @@ def run_measurement(
         "state": "running",
         "source": _source_record(source),
         "settings": settings.as_record(),
-        "reference_frame": {"frame": reference_frame.index, "file": reference_frame.name},
-        "scale": {
-            "method": "paper: circle extreme points",
-            "scale_px_per_mm": reference.scale_px_per_mm,
-            "circle_diameter_px": reference.circle_diameter_px,
-            "circle_diameter_mm": settings.paper.circle_diameter_mm,
-            "parallax_corrected": False,
-        },
-        "paper_reference": asdict(reference),
+        "reference_frame": {"frame": references.frame.index, "file": references.frame.name},
+        "scale": _scale_record(references, settings),
         "environment": {
             "python": platform.python_version(),
             "opencv": cv2.__version__,
             "numpy": np.__version__,
         },
     }
+    if references.paper is not None:
+        record["paper_reference"] = asdict(references.paper)
+    if references.full is not None:
+        record["full_reference"] = references.full.record()
+        record["uncertainty_budget"] = uncertainty_budget_record(references.full)
     json_path = out_dir / "run.json"
     write_json(json_path, record)
     counts: Counter[str] = Counter()
     state = "interrupted"
     clock = time.perf_counter()
+    writers: list[CsvRowWriter] = []
     try:
-        with CsvRowWriter(out_dir / "measurements.csv", MEASUREMENT_COLUMNS) as writer:
-            for row in measure_frames(source, reference, settings):
-                writer.write(row.as_row())
-                counts[row.status] += 1
-                if progress is not None:
-                    progress(row)
+        measurements = CsvRowWriter(out_dir / "measurements.csv", columns_for(settings.mode))
+        writers.append(measurements)
+        curvature = centerlines = None
+        if settings.uses_full:
+            curvature = CsvRowWriter(out_dir / "curvature.csv", CURVATURE_COLUMNS)
+            centerlines = CsvRowWriter(out_dir / "centerlines.csv", CENTERLINE_COLUMNS)
+            writers += [curvature, centerlines]
+        for measured in measure_frames(source, references, settings):
+            measurements.write(measured.row)
+            if measured.full is not None and measured.full.shape is not None:
+                curvature_rows, centerline_rows = _shape_rows(
+                    measured.row["frame"],
+                    measured.full.shape,
+                    references.full,
+                    settings.full.curvature_samples,
+                )
+                curvature.write_many(curvature_rows)
+                centerlines.write_many(centerline_rows)
+            counts[measured.status] += 1
+            if progress is not None:
+                progress(measured)
         state = "complete"
     finally:
+        for writer in writers:
+            writer.close()
         record.update(
             state=state,
             finished_utc=datetime.now(UTC).isoformat(),
@@ -335,4 +528,23 @@ def run_measurement(
             status_counts=dict(sorted(counts.items())),
         )
         write_json(json_path, record)
-    return RunSummary(out_dir, sum(counts.values()), dict(counts), reference, state)
+    return RunSummary(out_dir, sum(counts.values()), dict(counts), references, state)
+
+
+def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
+    """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``."""
+    scale = reference.scale
+    return {
+        "method": "first order (GUM), standard uncertainties u (k = 1); U = 2u",
+        "scale_relative": scale.u_scale_px_per_mm / scale.scale_px_per_mm,
+        "scale_terms_px_per_mm": dict(scale.budget),
+        "clamp_localisation_px": reference.u_clamp_px,
+        "calibration_px": reference.u_calibration_px,
+        "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
+        "per_frame": (
+            "tip: along-strip end localisation (noise of the half-darkness crossing plus "
+            "an end-model term) and across-strip fit uncertainty; theta_tip: the fit's "
+            "end tangents from the points' scatter; lengths also carry the scale term "
+            "q u(s) / s"
+        ),
+    }

@@ -62,6 +62,16 @@ class CsvRowWriter:
         self._file.flush()
         self.rows_written += 1
 
+    def write_many(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Write several rows, then flush once."""
+        for row in rows:
+            unknown = set(row) - set(self.columns)
+            if unknown:
+                raise KeyError(f"row has columns not in the header: {sorted(unknown)}")
+            self._writer.writerow([format_cell(row.get(name)) for name in self.columns])
+        self._file.flush()
+        self.rows_written += len(rows)
+
     def close(self) -> None:
         """Close the file."""
         if not self._file.closed:

@@ -51,9 +51,9 @@ def test_run_json_records_the_run(capsys, drawn_sequence, tmp_path):
     assert record["state"] == "complete"
     assert record["status_counts"] == {"ok": 12}
     assert record["settings"]["paper"]["threshold"] == 110
-    assert record["scale"]["scale_px_per_mm"] > 0
-    assert record["scale"]["parallax_corrected"] is False
-    assert record["command_line"][:2] == ["ipmc", "measure"] or record["command_line"]
+    assert record["scale"]["paper"]["scale_px_per_mm"] > 0
+    assert record["scale"]["paper"]["parallax_corrected"] is False
+    assert record["command_line"][:2] == ["ipmc", "measure"]
     assert record["version"]
 
 
@@ -214,7 +214,7 @@ def test_camera_without_distortion_changes_nothing(capsys, drawn_sequence, tmp_p
     # An identity undistortion remaps every pixel onto itself (bilinear weights 1, 0).
     assert read_rows(plain) == read_rows(corrected)
     record = json.loads((corrected / "run.json").read_text())
-    assert record["settings"]["preprocess"]["camera_model"] == str(camera)
+    assert record["settings"]["paper_preprocess"]["camera_model"] == str(camera)
 
 
 def test_camera_of_another_size_is_a_clear_error(capsys, drawn_sequence, tmp_path):

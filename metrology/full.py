@@ -1,0 +1,585 @@
+"""``full`` mode: the strip's whole shape at any bending angle, with uncertainties.
+
+Per frame (DESIGN.md, "The extension"): the strip is segmented from the clamp
+(:mod:`metrology.segmentation`), its sub-pixel centerline extracted
+(:mod:`metrology.centerline`), the points undistorted with the camera model
+when one is given, converted to sample-plane mm with the scale
+(:mod:`metrology.scale`) and a smooth curve fitted (:mod:`metrology.shape`).
+Every reported quantity carries a first-order standard uncertainty from the
+scale's budget, the points' localisation and the calibration.
+
+Coordinates: ``(x, y)`` mm, x right, y down, origin at the clamp C. The
+reference strip axis is the reference frame's tangent at the clamp,
+``e = (sin phi0, cos phi0)``; its normal ``n = (cos phi0, -sin phi0)`` points to
+image right for a hanging strip, so deflection has the sign of theta_tip.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from metrology.centerline import CenterlineError, CenterlinePx, extract_centerline
+from metrology.errors import MetrologyError
+from metrology.scale import CircleDetection, Scale, find_reference_circle, scale_from_circle
+from metrology.scale import scale_from_value as _scale_from_value
+from metrology.segmentation import auto_threshold, find_clamp, segment_strip
+from metrology.shape import ShapeFit, fit_shape
+
+__all__ = [
+    "FULL_QUANTITIES",
+    "FullParameters",
+    "FullReference",
+    "FullResult",
+    "full_reference",
+    "measure_full_frame",
+]
+
+#: Quantities of ``full`` mode, each written with a ``_u`` standard uncertainty.
+FULL_QUANTITIES = (
+    "tip_x_mm",
+    "tip_y_mm",
+    "displacement_mm",
+    "deflection_mm",
+    "axial_mm",
+    "theta_tip_deg",
+    "chord_angle_deg",
+    "arc_length_mm",
+    "mean_curvature_per_mm",
+    "max_curvature_per_mm",
+    "radius_mm",
+    "tip_path_mm",
+)
+
+
+@dataclass(frozen=True)
+class FullParameters:
+    """Options of ``full`` mode.
+
+    Attributes
+    ----------
+    threshold : float or None
+        Grey level separating dark from light; None picks Otsu's threshold on
+        the reference frame (:func:`metrology.segmentation.auto_threshold`).
+    circle_diameter_mm : float
+        Printed diameter of the reference circle.
+    circle_tolerance_mm : float
+        Standard uncertainty of the printed diameter.
+    circle_offset_mm, camera_distance_mm : float or None
+        dz (circle plane behind the strip) and Z (camera to strip) for the
+        parallax correction; both or neither.
+    u_circle_offset_mm, u_camera_distance_mm : float
+        Their standard uncertainties.
+    scale_px_per_mm, u_scale_px_per_mm : float or None, float
+        A scale given by the user instead of the circle.
+    clamp_px : (float, float) or None
+        The clamp point C in the (distorted) frame; None finds where the strip
+        enters through the top edge.
+    blur_sigma_px : float
+        Expected optics blur, sizes the sampling windows.
+    knot_spacing_mm : float
+        Resolution of the curvature along the strip.
+    curvature_samples : int
+        Points of ``curvature.csv`` per frame.
+    crop_origin_px : (int, int)
+        Where the frames' crop starts in the camera's full image: measured
+        points are shifted back by it before lens correction.
+    """
+
+    threshold: float | None = None
+    circle_diameter_mm: float = 50.0
+    circle_tolerance_mm: float = 0.0
+    circle_offset_mm: float | None = None
+    camera_distance_mm: float | None = None
+    u_circle_offset_mm: float = 0.0
+    u_camera_distance_mm: float = 0.0
+    scale_px_per_mm: float | None = None
+    u_scale_px_per_mm: float = 0.0
+    clamp_px: tuple[float, float] | None = None
+    blur_sigma_px: float = 1.0
+    knot_spacing_mm: float = 4.0
+    curvature_samples: int = 51
+    crop_origin_px: tuple[int, int] = (0, 0)
+
+    def __post_init__(self) -> None:
+        if (self.circle_offset_mm is None) != (self.camera_distance_mm is None):
+            raise MetrologyError(
+                "the parallax correction needs both --circle-offset-mm (dz) and "
+                "--camera-distance-mm (Z)"
+            )
+
+
+@dataclass(frozen=True)
+class FullReference:
+    """What the reference frame fixes for ``full`` mode.
+
+    Attributes
+    ----------
+    threshold : float
+        Grey level used in every frame.
+    scale : Scale
+        Sample-plane scale with its uncertainty budget.
+    circle : CircleDetection or None
+        The circle (None when the scale was given).
+    clamp_px : (2,) ndarray
+        C in the distorted frame.
+    clamp_undistorted_px : (2,) ndarray
+        C after lens correction.
+    u_clamp_px : float
+        Standard uncertainty of C (each coordinate).
+    phi0_rad : float
+        Tangent angle of the reference strip at the clamp (the reference axis).
+    u_phi0_rad : float
+        Its standard uncertainty.
+    tip0_mm : (2,) ndarray
+        T(0).
+    tip0_cov_mm2 : (2, 2) ndarray
+        Its localisation covariance (without the scale term).
+    u_calibration_px : float
+        Calibration term of a point's relative position (0 without a model).
+    """
+
+    threshold: float
+    scale: Scale
+    circle: CircleDetection | None
+    clamp_px: np.ndarray
+    clamp_undistorted_px: np.ndarray
+    u_clamp_px: float
+    phi0_rad: float
+    u_phi0_rad: float
+    tip0_mm: np.ndarray
+    tip0_cov_mm2: np.ndarray
+    u_calibration_px: float
+    undistort: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready summary for ``run.json``."""
+        row = self.scale.to_row()
+        return {
+            "threshold": self.threshold,
+            "scale": row,
+            "scale_budget_px_per_mm": dict(self.scale.budget),
+            "clamp_px": self.clamp_px.tolist(),
+            "clamp_undistorted_px": self.clamp_undistorted_px.tolist(),
+            "u_clamp_px": self.u_clamp_px,
+            "reference_axis_deg": math.degrees(self.phi0_rad),
+            "u_reference_axis_deg": math.degrees(self.u_phi0_rad),
+            "tip0_mm": self.tip0_mm.tolist(),
+            "u_calibration_px": self.u_calibration_px,
+        }
+
+
+@dataclass(frozen=True)
+class FullResult:
+    """``full`` mode's measurement of one frame.
+
+    Attributes
+    ----------
+    status : str
+        ``"ok"``, or why the numbers are missing or partial: ``"no_strip"``,
+        ``"strip_leaves_image"`` (numbers cover what is visible),
+        ``"skeleton_loop"``, ``"centerline_failed"``.
+    message : str
+        For people.
+    values : dict of str to float
+        Each of :data:`FULL_QUANTITIES` and its ``<name>_u`` (NaN when missing).
+    tip_mm : (2,) ndarray or None
+        T, for the tip path.
+    tip_cov_mm2 : (2, 2) ndarray or None
+        Its localisation covariance.
+    shape : ShapeFit or None
+        The fitted shape.
+    centerline : CenterlinePx or None
+        The measured centerline in the frame's pixels.
+    """
+
+    status: str
+    message: str
+    values: dict[str, float]
+    tip_mm: np.ndarray | None = None
+    tip_cov_mm2: np.ndarray | None = None
+    shape: ShapeFit | None = None
+    centerline: CenterlinePx | None = None
+    n_fragments: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """True for a measured frame (``strip_leaves_image`` included)."""
+        return self.shape is not None
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def _dark_mask(grey: np.ndarray, threshold: float, circle: CircleDetection | None) -> np.ndarray:
+    """Dark pixels (after a light blur against noise), the circle's disc removed."""
+    dark = cv2.GaussianBlur(grey, (0, 0), 0.8) < threshold
+    if circle is not None:
+        disc = np.zeros(grey.shape, np.uint8)
+        a, b = circle.semi_axes_px
+        cv2.ellipse(
+            disc,
+            (round(circle.centre_px[0] * 16), round(circle.centre_px[1] * 16)),
+            (round((a + 4.0) * 16), round((b + 4.0) * 16)),
+            circle.angle_deg,
+            0,
+            360,
+            1,
+            thickness=-1,
+            shift=4,
+        )
+        dark &= disc == 0
+    return dark
+
+
+def _to_mm(
+    points_px: np.ndarray,
+    reference_origin_px: np.ndarray,
+    scale: Scale,
+    undistort: Callable[[np.ndarray], np.ndarray] | None,
+) -> np.ndarray:
+    points = np.asarray(points_px, dtype=float).reshape(-1, 2)
+    if undistort is not None:
+        points = np.asarray(undistort(points), dtype=float)
+    return (points - reference_origin_px) / scale.scale_px_per_mm
+
+
+def _refine_clamp(
+    centerline: CenterlinePx, coarse: tuple[float, float]
+) -> tuple[np.ndarray, float]:
+    """C from a line through the first body points, met with the top edge (v = -0.5)."""
+    body = centerline.points_px[1:]
+    near = body[body[:, 1] <= coarse[1] + 15.0]
+    if near.shape[0] < 4:
+        return np.asarray(coarse, float), 0.5
+    v = near[:, 1]
+    slope, intercept = np.polyfit(v, near[:, 0], 1)
+    residual = near[:, 0] - (slope * v + intercept)
+    u_clamp = (
+        float(np.std(residual, ddof=2) / np.sqrt(near.shape[0])) if near.shape[0] > 3 else 0.5
+    )
+    return np.array([slope * coarse[1] + intercept, coarse[1]]), max(u_clamp, 0.01)
+
+
+def _calibration_term(camera: Any | None) -> float:
+    """A point's calibration uncertainty relative to another's, in px.
+
+    The model's RMS reprojection error is one corner's scatter about the model;
+    the model itself is known to that over the square root of the views that
+    constrain it. Absolute projection uncertainty (mostly the principal point)
+    moves every point alike and cancels in the relative positions measured here.
+    """
+    if camera is None:
+        return 0.0
+    rms = camera.rms_reprojection_error_px or 0.0
+    views = max(len(camera.views_used or ()), 1)
+    return float(rms) / math.sqrt(views)
+
+
+def full_reference(
+    image: np.ndarray,
+    *,
+    parameters: FullParameters,
+    camera: Any | None = None,
+    frame_name: str = "reference frame",
+) -> FullReference:
+    """Measure the reference frame: threshold, scale, clamp, reference axis, T(0).
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8 (BGR) or (H, W) grey
+        The reference frame as decoded (distorted).
+    parameters : FullParameters
+    camera : calibration.model.CameraModel, optional
+        Lens model; the measured points are undistorted with it.
+    frame_name : str
+        For messages.
+
+    Returns
+    -------
+    FullReference
+
+    Raises
+    ------
+    MetrologyError
+        No circle (and no ``scale_px_per_mm``), no clamp, no strip.
+    """
+    grey = _grey(image)
+    threshold = parameters.threshold if parameters.threshold is not None else auto_threshold(grey)
+    undistort = None
+    if camera is not None:
+        from calibration.undistort import undistort_points
+
+        offset = np.asarray(parameters.crop_origin_px, dtype=float)
+
+        def undistort(points_px: np.ndarray) -> np.ndarray:
+            return undistort_points(camera, np.asarray(points_px, float) + offset)
+
+    circle = None
+    try:
+        if parameters.scale_px_per_mm is not None:
+            scale = _scale_from_value(
+                parameters.scale_px_per_mm, u_scale_px_per_mm=parameters.u_scale_px_per_mm
+            )
+            try:
+                circle = find_reference_circle(grey, threshold=threshold)
+            except MetrologyError:
+                circle = None
+        else:
+            circle = find_reference_circle(grey, threshold=threshold)
+            scale = scale_from_circle(
+                circle,
+                circle_diameter_mm=parameters.circle_diameter_mm,
+                circle_tolerance_mm=parameters.circle_tolerance_mm,
+                circle_offset_mm=parameters.circle_offset_mm,
+                camera_distance_mm=parameters.camera_distance_mm,
+                u_circle_offset_mm=parameters.u_circle_offset_mm,
+                u_camera_distance_mm=parameters.u_camera_distance_mm,
+                undistort_points=undistort,
+            )
+    except MetrologyError as error:
+        raise MetrologyError(f"{frame_name}: {error}") from None
+
+    dark = _dark_mask(grey, threshold, circle)
+    try:
+        coarse = parameters.clamp_px if parameters.clamp_px is not None else find_clamp(dark)
+        strip = segment_strip(dark, clamp_px=coarse)
+        centerline = extract_centerline(
+            grey, strip.mask, clamp_px=coarse, blur_sigma_px=parameters.blur_sigma_px
+        )
+    except MetrologyError as error:
+        raise MetrologyError(f"{frame_name}: {error}") from None
+    if parameters.clamp_px is None:
+        clamp, u_clamp = _refine_clamp(centerline, coarse)
+    else:
+        clamp, u_clamp = np.asarray(parameters.clamp_px, float), 0.5
+    clamp_undistorted = (
+        np.asarray(undistort(clamp[None, :]), float)[0] if undistort is not None else clamp
+    )
+    partial_reference = FullReference(
+        threshold=float(threshold),
+        scale=scale,
+        circle=circle,
+        clamp_px=clamp,
+        clamp_undistorted_px=clamp_undistorted,
+        u_clamp_px=u_clamp,
+        phi0_rad=0.0,
+        u_phi0_rad=0.0,
+        tip0_mm=np.zeros(2),
+        tip0_cov_mm2=np.zeros((2, 2)),
+        u_calibration_px=_calibration_term(camera),
+        undistort=undistort,
+    )
+    result = measure_full_frame(image, partial_reference, parameters=parameters)
+    if result.shape is None:
+        raise MetrologyError(f"{frame_name}: {result.message}")
+    return FullReference(
+        threshold=float(threshold),
+        scale=scale,
+        circle=circle,
+        clamp_px=clamp,
+        clamp_undistorted_px=clamp_undistorted,
+        u_clamp_px=u_clamp,
+        phi0_rad=float(result.shape.phi_rad[0]),
+        u_phi0_rad=float(result.shape.u_phi0_rad),
+        tip0_mm=result.tip_mm,
+        tip0_cov_mm2=result.tip_cov_mm2,
+        u_calibration_px=partial_reference.u_calibration_px,
+        undistort=undistort,
+    )
+
+
+def _missing(status: str, message: str) -> FullResult:
+    values = {}
+    for name in FULL_QUANTITIES:
+        values[name] = math.nan
+        values[f"{name}_u"] = math.nan
+    return FullResult(status=status, message=message, values=values)
+
+
+def measure_full_frame(
+    image: np.ndarray, reference: FullReference, *, parameters: FullParameters
+) -> FullResult:
+    """Measure one frame in ``full`` mode; never raises for a bad frame.
+
+    The tip path is not known from one frame: ``tip_path_mm`` is left NaN here
+    and filled in by the caller, which sees the frames in order
+    (:func:`accumulate_tip_path`).
+
+    Parameters
+    ----------
+    image : (H, W, 3) ndarray of uint8 (BGR) or (H, W) grey
+    reference : FullReference
+    parameters : FullParameters
+
+    Returns
+    -------
+    FullResult
+    """
+    grey = _grey(image)
+    dark = _dark_mask(grey, reference.threshold, reference.circle)
+    coarse = (float(reference.clamp_px[0]), float(reference.clamp_px[1]))
+    try:
+        strip = segment_strip(dark, clamp_px=coarse)
+    except MetrologyError as error:
+        return _missing("no_strip", str(error))
+    if strip.has_hole:
+        return _missing(
+            "skeleton_loop",
+            "the strip's mask encloses background (it touches itself or the threshold "
+            "merged it with something): its centerline would be a loop",
+        )
+    try:
+        centerline = extract_centerline(
+            grey, strip.mask, clamp_px=coarse, blur_sigma_px=parameters.blur_sigma_px
+        )
+    except CenterlineError as error:
+        return _missing("centerline_failed", str(error))
+    scale = reference.scale
+    s = scale.scale_px_per_mm
+    origin = reference.clamp_undistorted_px
+    body = _to_mm(centerline.points_px, origin, scale, reference.undistort)
+    body[0] = 0.0  # the clamp point C itself, by definition the origin
+    tip_px = centerline.tip_px
+    tip_raw_mm = _to_mm(tip_px, origin, scale, reference.undistort)[0]
+    try:
+        shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=parameters.knot_spacing_mm)
+    except MetrologyError as error:
+        return _missing("centerline_failed", str(error))
+
+    tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
+    tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
+    normal = np.array([tangent[1], -tangent[0]])
+    u_along_mm = centerline.u_tip_along_px / s
+    u_point_mm2 = (reference.u_clamp_px**2 + reference.u_calibration_px**2) / s**2
+    tip_cov = (
+        u_along_mm**2 * np.outer(tangent, tangent)
+        + shape.u_tip_across_mm**2 * np.outer(normal, normal)
+        + u_point_mm2 * np.eye(2)
+    )
+    rel_s = scale.u_scale_px_per_mm / s
+
+    def with_scale(value: float, u_local: float) -> float:
+        return math.hypot(u_local, abs(value) * rel_s)
+
+    values: dict[str, float] = {}
+    values["tip_x_mm"], values["tip_y_mm"] = float(tip[0]), float(tip[1])
+    values["tip_x_mm_u"] = with_scale(tip[0], math.sqrt(tip_cov[0, 0]))
+    values["tip_y_mm_u"] = with_scale(tip[1], math.sqrt(tip_cov[1, 1]))
+
+    displacement = tip - reference.tip0_mm
+    displacement_cov = tip_cov + reference.tip0_cov_mm2
+    length = float(np.hypot(*displacement))
+    if length > 0:
+        direction = displacement / length
+        u_length = math.sqrt(float(direction @ displacement_cov @ direction))
+    else:
+        u_length = math.sqrt(float(np.trace(displacement_cov)) / 2.0)
+    values["displacement_mm"] = length
+    values["displacement_mm_u"] = with_scale(length, u_length)
+
+    phi0 = reference.phi0_rad
+    axis = np.array([math.sin(phi0), math.cos(phi0)])
+    axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
+    deflection = float(displacement @ axis_normal)
+    axial = float(displacement @ axis)
+    u_deflection = math.sqrt(
+        float(axis_normal @ displacement_cov @ axis_normal) + (axial * reference.u_phi0_rad) ** 2
+    )
+    u_axial = math.sqrt(
+        float(axis @ displacement_cov @ axis) + (deflection * reference.u_phi0_rad) ** 2
+    )
+    values["deflection_mm"], values["deflection_mm_u"] = (
+        deflection,
+        with_scale(deflection, u_deflection),
+    )
+    values["axial_mm"], values["axial_mm_u"] = axial, with_scale(axial, u_axial)
+
+    values["theta_tip_deg"] = math.degrees(shape.theta_tip_rad)
+    values["theta_tip_deg_u"] = math.degrees(shape.u_theta_tip_rad)
+
+    gamma, u_gamma = _chord_angle(reference.tip0_mm, reference.tip0_cov_mm2, tip, tip_cov)
+    values["chord_angle_deg"], values["chord_angle_deg_u"] = gamma, u_gamma
+
+    arc = shape.length_mm
+    u_arc_local = math.hypot(u_along_mm, reference.u_clamp_px / s)
+    values["arc_length_mm"], values["arc_length_mm_u"] = arc, with_scale(arc, u_arc_local)
+    u_arc = values["arc_length_mm_u"]
+
+    mean_k = shape.theta_tip_rad / arc
+    u_mean_k = math.hypot(shape.u_theta_tip_rad / arc, mean_k * u_arc / arc)
+    values["mean_curvature_per_mm"], values["mean_curvature_per_mm_u"] = mean_k, u_mean_k
+    values["max_curvature_per_mm"] = shape.max_curvature_per_mm
+    values["max_curvature_per_mm_u"] = with_scale(
+        shape.max_curvature_per_mm, shape.u_max_curvature_per_mm
+    )
+    if mean_k != 0:
+        values["radius_mm"] = 1.0 / mean_k
+        values["radius_mm_u"] = u_mean_k / mean_k**2
+    else:
+        values["radius_mm"], values["radius_mm_u"] = math.inf, math.nan
+    values["tip_path_mm"], values["tip_path_mm_u"] = math.nan, math.nan
+
+    status, message = "ok", ""
+    if strip.touches_border:
+        status = "strip_leaves_image"
+        message = (
+            "the strip reaches the image border: the tip may be outside the frame, and "
+            "the arc length covers only what is visible"
+        )
+    elif strip.n_fragments > 1:
+        message = f"the strip was joined from {strip.n_fragments} pieces across small gaps"
+    return FullResult(
+        status=status,
+        message=message,
+        values=values,
+        tip_mm=tip,
+        tip_cov_mm2=tip_cov,
+        shape=shape,
+        centerline=centerline,
+        n_fragments=strip.n_fragments,
+    )
+
+
+def _chord_angle(
+    tip0: np.ndarray, cov0: np.ndarray, tip: np.ndarray, cov: np.ndarray
+) -> tuple[float, float]:
+    """The paper's gamma at C (the origin) from sub-pixel tips, and its uncertainty."""
+
+    def gamma(a: np.ndarray, b: np.ndarray) -> float:
+        cross = a[0] * b[1] - a[1] * b[0]
+        return math.degrees(math.atan2(abs(cross), float(a @ b)))
+
+    value = gamma(tip0, tip)
+    step = 1e-6
+    gradient = np.zeros(4)
+    point = np.concatenate([tip0, tip])
+    for k in range(4):
+        up, down = point.copy(), point.copy()
+        up[k] += step
+        down[k] -= step
+        gradient[k] = (gamma(up[:2], up[2:]) - gamma(down[:2], down[2:])) / (2 * step)
+    covariance = np.zeros((4, 4))
+    covariance[:2, :2], covariance[2:, 2:] = cov0, cov
+    return value, math.sqrt(max(float(gradient @ covariance @ gradient), 0.0))
+
+
+def tip_path_step(
+    previous_tip: np.ndarray, previous_cov: np.ndarray, tip: np.ndarray, cov: np.ndarray
+) -> tuple[float, float]:
+    """Length of one step of the tip's trajectory and its variance (mm, mm^2)."""
+    step = tip - previous_tip
+    length = float(np.hypot(*step))
+    total_cov = previous_cov + cov
+    if length > 0:
+        direction = step / length
+        variance = float(direction @ total_cov @ direction)
+    else:
+        variance = float(np.trace(total_cov)) / 2.0
+    return length, variance

@@ -1,0 +1,205 @@
+"""Segmentation of the strip: threshold, dark components, the strip from the clamp.
+
+The paper picks the strip as "the second largest contour", which dust, ink
+splashes, shadows and a strip broken up by the threshold defeat. Here the
+strip is the dark connected component that starts at the clamp point C and
+is elongated; fragments that continue it across small gaps (a lighter,
+silvery patch that falls above the threshold) are joined; small blobs that do
+not continue it (dust, splashes) are ignored. A frame whose strip cannot be
+told apart is flagged, never measured silently wrong.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from metrology.errors import MetrologyError
+
+__all__ = [
+    "ClampNotFoundError",
+    "StripMask",
+    "auto_threshold",
+    "find_clamp",
+    "segment_strip",
+]
+
+
+class ClampNotFoundError(MetrologyError):
+    """No strip enters the image at its top edge; the clamp must be given."""
+
+
+def auto_threshold(grey: np.ndarray) -> float:
+    """Otsu's threshold of a grey frame.
+
+    The scene is strongly bimodal (white background, black circle and dark
+    strip), which is the case Otsu's method is made for: it puts the threshold
+    between the two modes without a user's trial and error, and well above the
+    lightest (silvery) parts of the strip when the circle fills the dark mode.
+
+    Parameters
+    ----------
+    grey : (H, W) ndarray of uint8
+
+    Returns
+    -------
+    float
+        Grey level; pixels darker than it are dark.
+    """
+    value, _ = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    return float(value)
+
+
+@dataclass(frozen=True)
+class StripMask:
+    """The strip's pixels in one frame.
+
+    Attributes
+    ----------
+    mask : (H, W) ndarray of bool
+        Strip pixels (joined fragments included).
+    n_fragments : int
+        Dark components joined into the strip (1 when it is whole).
+    touches_border : bool
+        The strip reaches the left, right or bottom image edge: it may leave
+        the image.
+    has_hole : bool
+        The mask encloses background (the strip touches itself): a loop.
+    """
+
+    mask: np.ndarray
+    n_fragments: int
+    touches_border: bool
+    has_hole: bool
+
+
+def find_clamp(dark: np.ndarray, *, min_run_px: int = 2) -> tuple[float, float]:
+    """The clamp point C where the strip enters through the top image edge.
+
+    Parameters
+    ----------
+    dark : (H, W) ndarray of bool
+        Dark pixels of the reference frame, the circle excluded.
+    min_run_px : int
+        Shortest run of dark pixels in the top row that counts as the strip.
+
+    Returns
+    -------
+    (float, float)
+        ``(u, -0.5)``: the middle of the longest dark run in the first row, on
+        the top edge of the image (DESIGN.md: C is on that edge).
+
+    Raises
+    ------
+    ClampNotFoundError
+        No dark run in the first row.
+    """
+    row = np.concatenate(([False], dark[0].astype(bool), [False]))
+    changes = np.flatnonzero(np.diff(row.astype(np.int8)))
+    starts, stops = changes[0::2], changes[1::2]
+    lengths = stops - starts
+    if lengths.size == 0 or lengths.max() < min_run_px:
+        raise ClampNotFoundError(
+            "no strip enters the image through its top edge; give the clamp point "
+            "with --clamp U,V (pixels) or crop with --roi so the strip enters from the top"
+        )
+    best = int(np.argmax(lengths))
+    return (float(starts[best] + stops[best] - 1) / 2.0, -0.5)
+
+
+def _component_at(labels: np.ndarray, point: tuple[float, float], radius_px: float) -> int:
+    """Label of the dark component nearest to ``point`` within ``radius_px`` (0: none)."""
+    u, v = point
+    height, width = labels.shape
+    r = int(np.ceil(radius_px))
+    u0, u1 = max(int(np.floor(u)) - r, 0), min(int(np.ceil(u)) + r + 1, width)
+    v0, v1 = max(int(np.floor(v)) - r, 0), min(int(np.ceil(v)) + r + 1, height)
+    window = labels[v0:v1, u0:u1]
+    rows, cols = np.nonzero(window)
+    if rows.size == 0:
+        return 0
+    distance = np.hypot(cols + u0 - u, rows + v0 - v)
+    nearest = int(np.argmin(distance))
+    if distance[nearest] > radius_px:
+        return 0
+    return int(window[rows[nearest], cols[nearest]])
+
+
+def _far_end(points: np.ndarray, clamp: tuple[float, float]) -> np.ndarray:
+    """The component pixel farthest from the clamp (a cheap tip estimate)."""
+    distance = np.hypot(points[:, 0] - clamp[0], points[:, 1] - clamp[1])
+    return points[int(np.argmax(distance))]
+
+
+def segment_strip(
+    dark: np.ndarray,
+    *,
+    clamp_px: tuple[float, float],
+    max_gap_px: float = 6.0,
+    min_fragment_px: int = 6,
+    clamp_radius_px: float = 4.0,
+) -> StripMask:
+    """Select the strip's pixels: the dark component at the clamp, plus fragments.
+
+    Parameters
+    ----------
+    dark : (H, W) ndarray of bool
+        Dark pixels (the reference circle already removed).
+    clamp_px : (float, float)
+        The clamp point C, ``(u, v)``.
+    max_gap_px : float
+        Largest gap between the strip's free end and a fragment that continues it.
+    min_fragment_px : int
+        Smallest fragment (pixels) joined; smaller blobs are dust.
+    clamp_radius_px : float
+        How close to C the strip's first component must come.
+
+    Returns
+    -------
+    StripMask
+
+    Raises
+    ------
+    MetrologyError
+        No dark component at the clamp.
+    """
+    dark = np.ascontiguousarray(dark, dtype=np.uint8)
+    _count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    first = _component_at(labels, (clamp_px[0], max(clamp_px[1], 0.0)), clamp_radius_px)
+    if first == 0:
+        raise MetrologyError(
+            f"no dark strip at the clamp point ({clamp_px[0]:.1f}, {clamp_px[1]:.1f}) px"
+        )
+    chosen = {first}
+    mask = labels == first
+    # Join fragments that continue the strip beyond small gaps, nearest first.
+    while True:
+        rows, cols = np.nonzero(mask)
+        points = np.column_stack([cols, rows]).astype(float)
+        end = _far_end(points, clamp_px)
+        candidate = _component_at(
+            np.where(np.isin(labels, list(chosen)), 0, labels), tuple(end), max_gap_px + 1.0
+        )
+        if candidate == 0 or stats[candidate, cv2.CC_STAT_AREA] < min_fragment_px:
+            break
+        fragment = labels == candidate
+        rows_f, cols_f = np.nonzero(fragment)
+        reach_fragment = np.hypot(cols_f - clamp_px[0], rows_f - clamp_px[1]).max()
+        reach_strip = np.hypot(end[0] - clamp_px[0], end[1] - clamp_px[1])
+        if reach_fragment <= reach_strip:
+            break  # it does not lead away from the clamp: not a continuation
+        chosen.add(candidate)
+        mask |= fragment
+    height, width = mask.shape
+    touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
+    filled = _fill_holes(mask)
+    has_hole = bool((filled & ~mask).sum() > 0)
+    return StripMask(mask=mask, n_fragments=len(chosen), touches_border=touches, has_hole=has_hole)
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    return ndimage.binary_fill_holes(mask)

@@ -1,0 +1,232 @@
+"""Shape of the strip from its centerline: arc length, tangent angle, curvature.
+
+Notation: the centerline has N measured points ``r_i = (x_i, y_i)`` in
+sample-plane mm, ordered from the clamp C to the tip T. A cubic least-squares
+B-spline ``r(t)`` is fitted to them, ``t`` being the normalised chord length;
+from it, on a dense grid: the arc length ``s``, the tangent angle
+``phi(s) = atan2(dx/ds, dy/ds)`` (0 hangs straight down, +y; positive swings
+towards +x), unwrapped, and the curvature ``kappa = dphi/ds``. The fit is
+linear in the data, so the localisation noise propagates exactly (to first
+order) into the end tangents and hence into ``theta_tip``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import BSpline, make_lsq_spline
+
+from metrology.errors import MetrologyError
+
+__all__ = ["ShapeFit", "fit_shape"]
+
+
+@dataclass(frozen=True)
+class ShapeFit:
+    """The fitted shape of one frame (sample-plane mm, radians inside).
+
+    Attributes
+    ----------
+    s_mm : (M,) ndarray
+        Arc length from C, dense grid.
+    x_mm, y_mm : (M,) ndarray
+        Fitted centerline.
+    phi_rad : (M,) ndarray
+        Tangent angle, unwrapped, absolute (0 = straight down).
+    kappa_per_mm : (M,) ndarray
+        Curvature dphi/ds.
+    length_mm : float
+        Arc length L.
+    theta_tip_rad : float
+        phi(L) - phi(0).
+    u_theta_tip_rad : float
+        Its standard uncertainty from the points' scatter.
+    u_phi0_rad : float
+        Standard uncertainty of the tangent at the clamp.
+    u_tip_across_mm : float
+        Standard uncertainty of the fitted end across the strip.
+    max_curvature_per_mm, u_max_curvature_per_mm : float
+        The signed curvature of largest magnitude and its standard uncertainty.
+    residual_rms_mm : float
+        RMS distance of the measured points from the fit.
+    n_points : int
+        Points fitted.
+    """
+
+    s_mm: np.ndarray
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    phi_rad: np.ndarray
+    kappa_per_mm: np.ndarray
+    length_mm: float
+    theta_tip_rad: float
+    u_theta_tip_rad: float
+    u_phi0_rad: float
+    u_tip_across_mm: float
+    max_curvature_per_mm: float
+    u_max_curvature_per_mm: float
+    residual_rms_mm: float
+    n_points: int
+
+    def resample(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, kappa)`` at ``n`` equally spaced arc lengths from 0 to L."""
+        grid = np.linspace(0.0, self.length_mm, n)
+        return grid, np.interp(grid, self.s_mm, self.kappa_per_mm)
+
+
+def _knots(n_points: int, length: float, knot_spacing: float, degree: int) -> np.ndarray:
+    n_intervals = int(np.clip(round(length / knot_spacing), 1, max((n_points - 1) // 4, 1)))
+    interior = np.linspace(0.0, 1.0, n_intervals + 1)[1:-1]
+    return np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
+
+
+def fit_shape(
+    points_mm: np.ndarray,
+    *,
+    tip_mm: np.ndarray | None = None,
+    knot_spacing_mm: float = 4.0,
+    clamp_weight: float = 4.0,
+    max_turn_per_knot_rad: float = 0.8,
+    n_dense: int = 2001,
+    sigma_mm: float | None = None,
+) -> ShapeFit:
+    """Fit a smooth curve to a centerline and derive its shape.
+
+    Parameters
+    ----------
+    points_mm : (N, 2) ndarray of float
+        Centerline points ``(x, y)``: the clamp point first, then the body
+        towards the tip.
+    tip_mm : (2,) ndarray of float, optional
+        The tip, found beyond the body's last point. Only its distance along
+        the curve is used: the curve is extended beyond the body along its own
+        extrapolation to that distance, so the tip's across-strip position
+        (poorly determined by an end) cannot bend the end tangent. Without it
+        the curve ends at the last point.
+    knot_spacing_mm : float
+        Spacing of the spline's interior knots along the strip: the shortest
+        length over which curvature is resolved.
+    clamp_weight : float
+        Weight of the first point (the clamp, found by its own method)
+        relative to the others.
+    max_turn_per_knot_rad : float
+        Largest turn of the tangent within one knot interval: where the strip
+        curls tightly, knots are placed closer than ``knot_spacing_mm``.
+    n_dense : int
+        Samples of the dense output grid.
+    sigma_mm : float, optional
+        Localisation noise of one point across the strip; by default the RMS
+        residual of the fit.
+
+    Returns
+    -------
+    ShapeFit
+
+    Raises
+    ------
+    MetrologyError
+        Fewer than five points, or a curve of zero length.
+    """
+    points = np.asarray(points_mm, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 2 or points.shape[0] < 5:
+        raise MetrologyError(f"a centerline needs at least 5 points (N, 2); got {points.shape}")
+    steps = np.hypot(*np.diff(points, axis=0).T)
+    chord = np.concatenate([[0.0], np.cumsum(steps)])
+    if chord[-1] <= 0:
+        raise MetrologyError("the centerline has zero length")
+    t = chord / chord[-1]
+    # make_lsq_spline needs strictly increasing abscissae.
+    keep = np.concatenate([[True], np.diff(t) > 1e-12])
+    t, points = t[keep], points[keep]
+    degree = 3
+    knots = _knots(points.shape[0], chord[-1], knot_spacing_mm, degree)
+    weights = np.ones(points.shape[0])
+    weights[0] = clamp_weight
+    spline = make_lsq_spline(t, points, knots, k=degree, w=weights)
+    # Second pass: place knots evenly in length plus turning, so that a tightly
+    # curled end (radius of a few mm) gets knots as dense as its curvature needs.
+    turning = np.abs(np.diff(np.unwrap(np.arctan2(*spline.derivative(1)(t).T[[0, 1]]))))
+    measure = np.concatenate(
+        [
+            [0.0],
+            np.cumsum(np.diff(t) * chord[-1] / knot_spacing_mm + turning / max_turn_per_knot_rad),
+        ]
+    )
+    n_intervals = int(np.clip(round(measure[-1]), 1, max((points.shape[0] - 1) // 4, 1)))
+    if n_intervals > knots.size - 2 * (degree + 1) + 1:
+        interior = np.interp(np.linspace(0, measure[-1], n_intervals + 1)[1:-1], measure, t)
+        knots = np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
+        spline = make_lsq_spline(t, points, knots, k=degree, w=weights)
+
+    t_end = 1.0
+    if tip_mm is not None:
+        # Extend along the spline's own extrapolation to the tip's along-curve distance.
+        end = spline(1.0)
+        direction = spline.derivative(1)(1.0)
+        speed_end = float(np.hypot(*direction))
+        beyond = float(np.dot(np.asarray(tip_mm, float) - end, direction / speed_end))
+        t_end = 1.0 + max(beyond, 0.0) / speed_end
+        for _ in range(3):  # refine: make the extension's arc length match
+            fine = np.linspace(1.0, t_end, 64)
+            arc = np.trapezoid(np.hypot(*spline.derivative(1)(fine).T), fine)
+            if arc <= 0:
+                break
+            t_end = 1.0 + (t_end - 1.0) * max(beyond, 0.0) / arc
+
+    grid = np.linspace(0.0, t_end, n_dense)
+    r = spline(grid)
+    d1 = spline.derivative(1)(grid)
+    d2 = spline.derivative(2)(grid)
+    speed = np.hypot(d1[:, 0], d1[:, 1])
+    # Arc length by the trapezoidal rule on the dense grid (error ~ 1e-8 relative).
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(grid))])
+    phi = np.unwrap(np.arctan2(d1[:, 0], d1[:, 1]))
+    kappa = (d1[:, 1] * d2[:, 0] - d1[:, 0] * d2[:, 1]) / speed**3
+
+    fitted = spline(t)
+    residual = points - fitted
+    tangent_at = spline.derivative(1)(t)
+    tangent_at /= np.hypot(tangent_at[:, 0], tangent_at[:, 1])[:, None]
+    across = residual[:, 0] * tangent_at[:, 1] - residual[:, 1] * tangent_at[:, 0]
+    dof = max(points.shape[0] - (knots.size - degree - 1), 1)
+    residual_rms = float(np.sqrt(np.sum(weights**2 * across**2) / dof))
+    sigma = residual_rms if sigma_mm is None else float(sigma_mm)
+
+    # Linear error propagation: the fit's coefficients are c = H y with
+    # H = (B^T W^2 B)^-1 B^T W^2 (make_lsq_spline weights multiply residuals), and
+    # each point moves across the curve by independent noise of deviation sigma / w.
+    basis = BSpline(knots, np.eye(knots.size - degree - 1), degree)
+    design = basis(t)
+    weighted = design * (weights**2)[:, None]
+    hat = np.linalg.solve(design.T @ weighted, weighted.T)
+    variance = sigma**2 / weights**2
+
+    def spread(row: np.ndarray) -> float:
+        return float(np.sqrt(np.sum(row**2 * variance)))
+
+    slope = basis.derivative(1)(np.array([0.0, t_end])) @ hat
+    speed0, speed1 = float(speed[0]), float(speed[-1])
+    u_phi0 = spread(slope[0]) / speed0
+    u_phi1 = spread(slope[1]) / speed1
+    covariance = float(np.sum(slope[0] * slope[1] * variance)) / (speed0 * speed1)
+    u_theta = float(np.sqrt(max(u_phi0**2 + u_phi1**2 - 2.0 * covariance, 0.0)))
+    u_tip_across = spread(basis(np.array([t_end]))[0] @ hat)
+    k_max = int(np.argmax(np.abs(kappa)))
+    u_kappa_max = spread(basis.derivative(2)(np.array([grid[k_max]]))[0] @ hat) / speed[k_max] ** 2
+    return ShapeFit(
+        s_mm=s,
+        x_mm=r[:, 0],
+        y_mm=r[:, 1],
+        phi_rad=phi,
+        kappa_per_mm=kappa,
+        length_mm=float(s[-1]),
+        theta_tip_rad=float(phi[-1] - phi[0]),
+        u_theta_tip_rad=u_theta,
+        u_phi0_rad=u_phi0,
+        u_tip_across_mm=u_tip_across,
+        max_curvature_per_mm=float(kappa[k_max]),
+        u_max_curvature_per_mm=u_kappa_max,
+        residual_rms_mm=residual_rms,
+        n_points=int(points.shape[0]),
+    )
