@@ -401,4 +401,4 @@ def _find_tip(
     slope = abs(d0 - d1) / (steps[k] - steps[k - 1])
     noise = float(np.std(np.diff(body)) / np.sqrt(2.0)) if body.size > 2 else 0.0
     u_tip = noise / slope if slope > 0 else float(thickness)
-    return tip, float(max(u_tip, 0.02))
+    return tip, float(max(u_tip, 0.005))

@@ -171,8 +171,10 @@ def run_demo(
     return DemoReport(table, stats, scene.folder, summary.out_dir, measurements_csv, plot)
 
 
-def calibrate_scene_camera(spec, folder: Path, *, n_views: int = 20) -> Path:
-    """Render ChArUco views through the scene's camera, calibrate it, save the model.
+def calibrate_scene_camera(
+    spec, folder: Path, *, n_views: int = 20, kind: str = "checkerboard"
+) -> Path:
+    """Render board views through the scene's camera, calibrate it, save the model.
 
     Returns the path of the model (``camera.yaml``).
     """
@@ -194,7 +196,7 @@ def calibrate_scene_camera(spec, folder: Path, *, n_views: int = 20) -> Path:
         lens_model="opencv5",
         backend="synthetic",
     )
-    write_synthetic_calibration_set("charuco", folder, camera=true_camera, n_views=n_views)
+    write_synthetic_calibration_set(kind, folder, camera=true_camera, n_views=n_views)
     board = load_board_spec(folder / "board.yaml")
     result = calibrate_images(sorted(folder.glob("view_*.png")), board)
     model_path = folder / "camera.yaml"

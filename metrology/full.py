@@ -102,7 +102,7 @@ class FullParameters:
     u_scale_px_per_mm: float = 0.0
     clamp_px: tuple[float, float] | None = None
     blur_sigma_px: float = 1.0
-    knot_spacing_mm: float = 4.0
+    knot_spacing_mm: float = 5.0
     curvature_samples: int = 51
     crop_origin_px: tuple[int, int] = (0, 0)
 
@@ -139,7 +139,9 @@ class FullReference:
     tip0_mm : (2,) ndarray
         T(0).
     tip0_cov_mm2 : (2, 2) ndarray
-        Its localisation covariance (without the scale term).
+        Its random localisation covariance (without the scale and end-model terms).
+    tip0_tangent : (2,) ndarray
+        Unit tangent at T(0): the end-model offset acts along it.
     u_calibration_px : float
         Calibration term of a point's relative position (0 without a model).
     """
@@ -155,6 +157,7 @@ class FullReference:
     tip0_mm: np.ndarray
     tip0_cov_mm2: np.ndarray
     u_calibration_px: float
+    tip0_tangent: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0]))
     undistort: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
     def record(self) -> dict[str, Any]:
@@ -191,7 +194,10 @@ class FullResult:
     tip_mm : (2,) ndarray or None
         T, for the tip path.
     tip_cov_mm2 : (2, 2) ndarray or None
-        Its localisation covariance.
+        Its random localisation covariance (noise and fit; the end-model offset,
+        common to every frame, is not in it).
+    tip_tangent : (2,) ndarray or None
+        Unit tangent at T.
     shape : ShapeFit or None
         The fitted shape.
     centerline : CenterlinePx or None
@@ -203,6 +209,7 @@ class FullResult:
     values: dict[str, float]
     tip_mm: np.ndarray | None = None
     tip_cov_mm2: np.ndarray | None = None
+    tip_tangent: np.ndarray | None = None
     shape: ShapeFit | None = None
     centerline: CenterlinePx | None = None
     n_fragments: int = 0
@@ -267,19 +274,25 @@ def _refine_clamp(
     return np.array([slope * coarse[1] + intercept, coarse[1]]), max(u_clamp, 0.01)
 
 
+#: Standard uncertainty of the tip's end model, px: the half-darkness crossing
+#: takes the strip's end as square and the blur as symmetric; a rounded or
+#: chamfered end, anti-aliasing and the pixel grid move it by about a tenth of
+#: pixel (measured against rendered truth, see ``ipmc validate``).
+END_MODEL_PX = 0.08
+
+
 def _calibration_term(camera: Any | None) -> float:
     """A point's calibration uncertainty relative to another's, in px.
 
-    The model's RMS reprojection error is one corner's scatter about the model;
-    the model itself is known to that over the square root of the views that
-    constrain it. Absolute projection uncertainty (mostly the principal point)
-    moves every point alike and cancels in the relative positions measured here.
+    The model's RMS reprojection error, the scatter of one corner about the
+    model, stands for how well the model's distortion places one point
+    relative to another. Absolute projection uncertainty (mostly the principal
+    point) moves every point alike and cancels in the relative positions
+    measured here.
     """
     if camera is None:
         return 0.0
-    rms = camera.rms_reprojection_error_px or 0.0
-    views = max(len(camera.views_used or ()), 1)
-    return float(rms) / math.sqrt(views)
+    return float(camera.rms_reprojection_error_px or 0.0)
 
 
 def full_reference(
@@ -390,6 +403,7 @@ def full_reference(
         u_phi0_rad=float(result.shape.u_phi0_rad),
         tip0_mm=result.tip_mm,
         tip0_cov_mm2=result.tip_cov_mm2,
+        tip0_tangent=result.tip_tangent,
         u_calibration_px=partial_reference.u_calibration_px,
         undistort=undistort,
     )
@@ -452,16 +466,26 @@ def measure_full_frame(
         shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=parameters.knot_spacing_mm)
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
+    u_theta = shape.u_theta_tip_rad
+    u_kappa_max = shape.u_max_curvature_per_mm
 
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
     tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
     normal = np.array([tangent[1], -tangent[0]])
     u_along_mm = centerline.u_tip_along_px / s
-    u_point_mm2 = (reference.u_clamp_px**2 + reference.u_calibration_px**2) / s**2
+    u_end_model_mm = END_MODEL_PX / s
+    # Random part (noise, fit, calibration); the end model's offset along the tip
+    # tangent and the clamp's position are the same in every frame, so they are kept
+    # apart: they cancel in displacements and in the tip path.
     tip_cov = (
         u_along_mm**2 * np.outer(tangent, tangent)
         + shape.u_tip_across_mm**2 * np.outer(normal, normal)
-        + u_point_mm2 * np.eye(2)
+        + (reference.u_calibration_px / s) ** 2 * np.eye(2)
+    )
+    tip_cov_total = (
+        tip_cov
+        + u_end_model_mm**2 * np.outer(tangent, tangent)
+        + (reference.u_clamp_px / s) ** 2 * np.eye(2)
     )
     rel_s = scale.u_scale_px_per_mm / s
 
@@ -470,11 +494,12 @@ def measure_full_frame(
 
     values: dict[str, float] = {}
     values["tip_x_mm"], values["tip_y_mm"] = float(tip[0]), float(tip[1])
-    values["tip_x_mm_u"] = with_scale(tip[0], math.sqrt(tip_cov[0, 0]))
-    values["tip_y_mm_u"] = with_scale(tip[1], math.sqrt(tip_cov[1, 1]))
+    values["tip_x_mm_u"] = with_scale(tip[0], math.sqrt(tip_cov_total[0, 0]))
+    values["tip_y_mm_u"] = with_scale(tip[1], math.sqrt(tip_cov_total[1, 1]))
 
     displacement = tip - reference.tip0_mm
-    displacement_cov = tip_cov + reference.tip0_cov_mm2
+    end_offset = u_end_model_mm * (tangent - reference.tip0_tangent)
+    displacement_cov = tip_cov + reference.tip0_cov_mm2 + np.outer(end_offset, end_offset)
     length = float(np.hypot(*displacement))
     if length > 0:
         direction = displacement / length
@@ -502,23 +527,28 @@ def measure_full_frame(
     values["axial_mm"], values["axial_mm_u"] = axial, with_scale(axial, u_axial)
 
     values["theta_tip_deg"] = math.degrees(shape.theta_tip_rad)
-    values["theta_tip_deg_u"] = math.degrees(shape.u_theta_tip_rad)
+    values["theta_tip_deg_u"] = math.degrees(u_theta)
 
-    gamma, u_gamma = _chord_angle(reference.tip0_mm, reference.tip0_cov_mm2, tip, tip_cov)
+    gamma, u_gamma = _chord_angle(
+        reference.tip0_mm,
+        reference.tip0_cov_mm2,
+        tip,
+        tip_cov,
+        u_end_model_mm * reference.tip0_tangent,
+        u_end_model_mm * tangent,
+    )
     values["chord_angle_deg"], values["chord_angle_deg_u"] = gamma, u_gamma
 
     arc = shape.length_mm
-    u_arc_local = math.hypot(u_along_mm, reference.u_clamp_px / s)
+    u_arc_local = math.sqrt(u_along_mm**2 + u_end_model_mm**2 + (reference.u_clamp_px / s) ** 2)
     values["arc_length_mm"], values["arc_length_mm_u"] = arc, with_scale(arc, u_arc_local)
     u_arc = values["arc_length_mm_u"]
 
     mean_k = shape.theta_tip_rad / arc
-    u_mean_k = math.hypot(shape.u_theta_tip_rad / arc, mean_k * u_arc / arc)
+    u_mean_k = math.hypot(u_theta / arc, mean_k * u_arc / arc)
     values["mean_curvature_per_mm"], values["mean_curvature_per_mm_u"] = mean_k, u_mean_k
     values["max_curvature_per_mm"] = shape.max_curvature_per_mm
-    values["max_curvature_per_mm_u"] = with_scale(
-        shape.max_curvature_per_mm, shape.u_max_curvature_per_mm
-    )
+    values["max_curvature_per_mm_u"] = with_scale(shape.max_curvature_per_mm, u_kappa_max)
     if mean_k != 0:
         values["radius_mm"] = 1.0 / mean_k
         values["radius_mm_u"] = u_mean_k / mean_k**2
@@ -541,6 +571,7 @@ def measure_full_frame(
         values=values,
         tip_mm=tip,
         tip_cov_mm2=tip_cov,
+        tip_tangent=tangent,
         shape=shape,
         centerline=centerline,
         n_fragments=strip.n_fragments,
@@ -548,9 +579,19 @@ def measure_full_frame(
 
 
 def _chord_angle(
-    tip0: np.ndarray, cov0: np.ndarray, tip: np.ndarray, cov: np.ndarray
+    tip0: np.ndarray,
+    cov0: np.ndarray,
+    tip: np.ndarray,
+    cov: np.ndarray,
+    offset0: np.ndarray,
+    offset: np.ndarray,
 ) -> tuple[float, float]:
-    """The paper's gamma at C (the origin) from sub-pixel tips, and its uncertainty."""
+    """The paper's gamma at C (the origin) from sub-pixel tips, and its uncertainty.
+
+    ``cov0`` and ``cov`` are the tips' independent covariances; ``offset0`` and
+    ``offset`` the end-model offsets of one standard uncertainty, which move
+    both tips together.
+    """
 
     def gamma(a: np.ndarray, b: np.ndarray) -> float:
         cross = a[0] * b[1] - a[1] * b[0]
@@ -567,19 +608,44 @@ def _chord_angle(
         gradient[k] = (gamma(up[:2], up[2:]) - gamma(down[:2], down[2:])) / (2 * step)
     covariance = np.zeros((4, 4))
     covariance[:2, :2], covariance[2:, 2:] = cov0, cov
+    common = np.concatenate([offset0, offset])
+    covariance += np.outer(common, common)
     return value, math.sqrt(max(float(gradient @ covariance @ gradient), 0.0))
 
 
-def tip_path_step(
-    previous_tip: np.ndarray, previous_cov: np.ndarray, tip: np.ndarray, cov: np.ndarray
-) -> tuple[float, float]:
-    """Length of one step of the tip's trajectory and its variance (mm, mm^2)."""
-    step = tip - previous_tip
-    length = float(np.hypot(*step))
-    total_cov = previous_cov + cov
-    if length > 0:
-        direction = step / length
-        variance = float(direction @ total_cov @ direction)
-    else:
-        variance = float(np.trace(total_cov)) / 2.0
-    return length, variance
+@dataclass
+class TipPath:
+    """The tip's trajectory length through the frames measured so far, with its u.
+
+    The path is ``P = sum |T_i - T_(i-1)|``. To first order a tip moves P by
+    ``(d_i - d_(i+1)) . dT_i``, with ``d_i`` the unit direction of the step into
+    it: along a smooth trajectory the interior tips' errors nearly cancel and
+    only the ends and the turns count. Each tip's localisation covariance is
+    propagated so.
+    """
+
+    tips: list[np.ndarray] = field(default_factory=list)
+    covariances: list[np.ndarray] = field(default_factory=list)
+    length_mm: float = 0.0
+    _settled_variance: float = 0.0
+    _last_direction: np.ndarray | None = None
+
+    def advance(self, tip: np.ndarray, covariance: np.ndarray) -> tuple[float, float]:
+        """Add the next frame's tip; return the path length so far and its u (mm)."""
+        tip = np.asarray(tip, float)
+        if not self.tips:
+            self.tips, self.covariances = [tip], [covariance]
+            return 0.0, 0.0
+        previous, previous_cov = self.tips[-1], self.covariances[-1]
+        step = tip - previous
+        length = float(np.hypot(*step))
+        direction = step / length if length > 0 else np.zeros(2)
+        self.length_mm += length
+        # The previous tip is now interior (or the first): its gradient is settled.
+        before = self._last_direction if self._last_direction is not None else np.zeros(2)
+        gradient = before - direction
+        self._settled_variance += float(gradient @ previous_cov @ gradient)
+        self._last_direction = direction
+        self.tips, self.covariances = [tip], [covariance]
+        variance = self._settled_variance + float(direction @ covariance @ direction)
+        return self.length_mm, math.sqrt(max(variance, 0.0))

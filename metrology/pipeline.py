@@ -28,9 +28,9 @@ from metrology.full import (
     FullParameters,
     FullReference,
     FullResult,
+    TipPath,
     full_reference,
     measure_full_frame,
-    tip_path_step,
 )
 from metrology.paper import PaperParameters, PaperReference, measure_paper_frame, paper_reference
 from metrology.results import CsvRowWriter, prepare_output_folder, write_json
@@ -199,24 +199,6 @@ def measure_reference(source: FrameSource, settings: MeasureSettings) -> Referen
     return References(frame, paper, full)
 
 
-@dataclass
-class _TipPath:
-    """Running tip path through the frames measured so far."""
-
-    tip: np.ndarray | None = None
-    cov: np.ndarray | None = None
-    length_mm: float = 0.0
-    variance_mm2: float = 0.0
-
-    def advance(self, tip: np.ndarray, cov: np.ndarray) -> tuple[float, float]:
-        if self.tip is not None:
-            step, variance = tip_path_step(self.tip, self.cov, tip, cov)
-            self.length_mm += step
-            self.variance_mm2 += variance
-        self.tip, self.cov = tip, cov
-        return self.length_mm, float(np.sqrt(self.variance_mm2))
-
-
 @dataclass(frozen=True)
 class MeasuredFrame:
     """One measured frame: the CSV row and, in ``full`` mode, its shape."""
@@ -247,7 +229,7 @@ def measure_frames(
     ------
     MeasuredFrame
     """
-    path = _TipPath()
+    path = TipPath()
     reference_scale = references.full.scale if references.full is not None else None
     for frame in source:
         row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}

@@ -400,7 +400,7 @@ class EdgePoints:
     valid : (N,) ndarray of bool
         Rays with one clean dark-to-light crossing.
     contrast : (N,) ndarray of float64
-        Paper minus disc level on each ray, grey levels.
+        Paper minus disc level on each ray, grey levels (NaN where not valid).
     edge_sigma_px : float
         Median blur of the edge (Gaussian sigma equivalent), px.
     curvature_shift_px : float

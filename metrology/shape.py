@@ -75,6 +75,25 @@ class ShapeFit:
         return grid, np.interp(grid, self.s_mm, self.kappa_per_mm)
 
 
+#: Longest lag of the residuals' autocorrelation used in the error propagation.
+MAX_CORRELATION_LAG = 10
+
+
+def _autocorrelation(values: np.ndarray, *, max_lag: int) -> list[float]:
+    """Lag 1..k autocorrelation of ``values``, up to the first lag below 0.05."""
+    centred = values - values.mean()
+    power = float(centred @ centred)
+    rho: list[float] = []
+    if centred.size < 4 or power == 0:
+        return rho
+    for lag in range(1, min(max_lag, centred.size - 2) + 1):
+        value = float(centred[lag:] @ centred[:-lag]) / power
+        if value < 0.05:
+            break
+        rho.append(value)
+    return rho
+
+
 def _knots(n_points: int, length: float, knot_spacing: float, degree: int) -> np.ndarray:
     n_intervals = int(np.clip(round(length / knot_spacing), 1, max((n_points - 1) // 4, 1)))
     interior = np.linspace(0.0, 1.0, n_intervals + 1)[1:-1]
@@ -87,7 +106,7 @@ def fit_shape(
     tip_mm: np.ndarray | None = None,
     knot_spacing_mm: float = 4.0,
     clamp_weight: float = 4.0,
-    max_turn_per_knot_rad: float = 0.8,
+    max_turn_per_knot_rad: float = 1.2,
     n_dense: int = 2001,
     sigma_mm: float | None = None,
 ) -> ShapeFit:
@@ -192,7 +211,10 @@ def fit_shape(
     dof = max(points.shape[0] - (knots.size - degree - 1), 1)
     residual_rms = float(np.sqrt(np.sum(weights**2 * across**2) / dof))
     sigma = residual_rms if sigma_mm is None else float(sigma_mm)
-
+    # Neighbouring points share pixels (overlapping profiles, the optics blur), so
+    # their errors are correlated over a few points: propagate with the residuals'
+    # own autocorrelation rho_k (sigma^2 rho_|i - j|), cut where it falls below 0.05.
+    correlation = _autocorrelation(across[1:], max_lag=MAX_CORRELATION_LAG)
     # Linear error propagation: the fit's coefficients are c = H y with
     # H = (B^T W^2 B)^-1 B^T W^2 (make_lsq_spline weights multiply residuals), and
     # each point moves across the curve by independent noise of deviation sigma / w.
@@ -202,14 +224,25 @@ def fit_shape(
     hat = np.linalg.solve(design.T @ weighted, weighted.T)
     variance = sigma**2 / weights**2
 
+    scaled_sd = np.sqrt(variance)
+
+    def covar(row_a: np.ndarray, row_b: np.ndarray) -> float:
+        a, b = row_a * scaled_sd, row_b * scaled_sd
+        total = float(a @ b)
+        for lag, rho in enumerate(correlation, start=1):
+            if lag >= a.size:
+                break
+            total += rho * float(a[lag:] @ b[:-lag] + a[:-lag] @ b[lag:])
+        return total
+
     def spread(row: np.ndarray) -> float:
-        return float(np.sqrt(np.sum(row**2 * variance)))
+        return float(np.sqrt(max(covar(row, row), 0.0)))
 
     slope = basis.derivative(1)(np.array([0.0, t_end])) @ hat
     speed0, speed1 = float(speed[0]), float(speed[-1])
     u_phi0 = spread(slope[0]) / speed0
     u_phi1 = spread(slope[1]) / speed1
-    covariance = float(np.sum(slope[0] * slope[1] * variance)) / (speed0 * speed1)
+    covariance = covar(slope[0], slope[1]) / (speed0 * speed1)
     u_theta = float(np.sqrt(max(u_phi0**2 + u_phi1**2 - 2.0 * covariance, 0.0)))
     u_tip_across = spread(basis(np.array([t_end]))[0] @ hat)
     k_max = int(np.argmax(np.abs(kappa)))

@@ -1,4 +1,4 @@
-"""Polygon coverage, exact across each sub-row, on a supersampled set of sub-rows.
+"""Exact polygon coverage: the area of each pixel inside a union of polygons.
 
 ``cv2.fillPoly`` rounds edge crossings to whole (sub)pixels and fills both end pixels of
 each span, so filled shapes grow by about half a sample on every side: a 4 px wide strip
@@ -7,21 +7,21 @@ s x s grid per pixel removes that growth but still quantises every edge to 1/s p
 ties an edge lying on a sample column to one side): a 3.75 px strip centred on a pixel
 centre comes out 0.13 px off centre at s = 4.
 
-This module instead cuts every pixel row into ``s^2`` sub-rows, horizontal lines at the
-sub-row centres (midpoint rule in y), and on each sub-row integrates the nonzero-winding
-inside test exactly in x (a 1-D box filter over the covered intervals between crossings).
-So every edge position is exact in x, at any sub-pixel position; only y is sampled, at a
-pitch of ``1 / s^2`` px:
+This module integrates the area instead, as scanline font rasterisers do. Every edge is
+cut into pieces that each lie in one cell (a pixel column by one of ``s`` bands of a
+pixel row); a piece adds its signed height to every cell right of it, and to its own
+cell the part of that height right of it (a trapezoid). A running sum along each row
+gives each pixel's covered area: exact (to rounding, about 1e-12 of a pixel) at any edge
+position, slope or vertex, for one polygon that does not cross itself or for polygons
+whose bounding boxes are disjoint.
 
-- an edge that is straight over a pixel's height and stays within one pixel column there
-  gives a covered width linear in y, which the midpoint rule integrates exactly: vertical
-  and slanted edges are exact (to rounding, 1e-12 px);
-- the remaining error is where the covered width bends within a sub-row (an edge crossing
-  a column boundary, a vertex): at most ``1 / s^2`` of a pixel's area per bend, in random
-  directions, and largest for near-horizontal edges, whose position is resolved to
-  ``1 / s^2`` px (an edge halfway between two sub-rows, as at pixel boundaries and centres
-  for even ``s^2``, is exact; one lying on a sub-row counts for one side only, by the
-  half-open rule).
+That sum counts area twice where polygons overlap, so overlaps take a second, sampled
+path that applies the nonzero winding rule: ``s^2`` sub-rows per pixel row, each a
+horizontal line at its centre along which the covered length of every pixel is exact (a
+1-D box filter over the runs between winding crossings). Vertical and slanted edges
+stay exact there; the coverage is resolved to ``1 / s^2`` px in y, where an edge bends
+within a sub-row or runs near horizontal (an edge lying on a sub-row counts for one
+side only, by the half-open rule).
 
 Pixel convention: OpenCV's; pixel (u, v) covers [u - 0.5, u + 0.5] x [v - 0.5, v + 0.5].
 """
@@ -37,6 +37,10 @@ __all__ = ["Box", "bounding_box", "polygon_area", "polygon_coverage"]
 
 #: A pixel box (u0, v0, u1, v1): columns u0..u1-1, rows v0..v1-1.
 Box = tuple[int, int, int, int]
+
+#: Coverage below this (accumulated rounding, not area) is set to zero, so that pixels
+#: the polygons miss are exactly 0.
+_ROUNDING = 1e-9
 
 
 def bounding_box(points_px: ArrayLike, *, pad_px: float, width: int, height: int) -> Box | None:
@@ -89,10 +93,9 @@ def polygon_coverage(
 ) -> NDArray[np.float32]:
     """Fraction of each pixel of ``box`` inside the union of ``polygons_px``.
 
-    Each pixel row is sampled at ``s^2`` sub-rows, v - 0.5 + (j + 0.5) / s^2 for
-    j = 0 .. s^2 - 1; along each sub-row the covered length within the pixel is exact. The
-    coverage is the mean of those lengths: exact for vertical and slanted edges, resolved
-    to ``1 / s^2`` px for horizontal ones (see the module docstring).
+    The exact area (to about 1e-12), unless polygons overlap: then the union is resolved
+    on ``supersampling^2`` sub-rows per pixel row, each exact in x (see the module
+    docstring).
 
     Parameters
     ----------
@@ -103,76 +106,172 @@ def polygon_coverage(
     box : Box
         Pixel box (u0, v0, u1, v1) to rasterise.
     supersampling : int
-        s >= 1; each pixel row is sampled at s^2 sub-rows (the budget of an s x s grid of
-        point samples, all spent in y since x is exact).
+        s >= 1: the exact path cuts each pixel row into s bands (which changes only the
+        rounding); where polygons overlap, each pixel row is sampled at s^2 sub-rows.
 
     Returns
     -------
     (v1 - v0, u1 - u0) ndarray of float32
-        Coverage in [0, 1] (not quantised: a multiple of 1 / s^2 only where no edge
-        crosses the pixel's sub-rows at a fractional position).
+        Coverage in [0, 1], not quantised.
     """
     u0, v0, u1, v1 = box
     width, height = u1 - u0, v1 - v0
-    n_sub = int(supersampling) ** 2
-    rows = height * n_sub
-    starts, ends = [], []
+    rings = []
     for polygon in polygons_px:
         p = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
         if len(p) >= 3:
-            if _signed_area(p) < 0.0:
-                # One orientation for all, so that overlaps add up instead of cancelling.
-                p = p[::-1]
-            # x: pixels from the box's left border (u0 - 0.5); y: sub-rows, sub-row r of
-            # the box lying on the line v = v0 - 0.5 + (r + 0.5) / n_sub.
-            grid = np.column_stack([p[:, 0] - u0 + 0.5, (p[:, 1] - v0 + 0.5) * n_sub - 0.5])
-            starts.append(grid)
-            ends.append(np.roll(grid, -1, axis=0))
-    if not starts or width <= 0 or height <= 0:
+            # One orientation for all, so that overlaps add up instead of cancelling.
+            rings.append(p[::-1] if _signed_area(p) < 0.0 else p)
+    if not rings or width <= 0 or height <= 0:
         return np.zeros((max(height, 0), max(width, 0)), np.float32)
-    a = np.concatenate(starts)
-    b = np.concatenate(ends)
-    ya, yb = a[:, 1], b[:, 1]
-    # Half-open in y: an edge crosses sub-row r when min(ya, yb) <= r < max(ya, yb), so
-    # every sub-row meets each closed polygon an even number of times.
-    first = np.clip(np.ceil(np.minimum(ya, yb)), 0, rows).astype(np.int64)
-    stop = np.clip(np.ceil(np.maximum(ya, yb)), 0, rows).astype(np.int64)
-    counts = stop - first
-    keep = np.flatnonzero(counts > 0)
-    if len(keep) == 0:
-        return np.zeros((height, width), np.float32)
-    a, b, first, counts = a[keep], b[keep], first[keep], counts[keep]
-    slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    rising = b[:, 1] > a[:, 1]
-    # One crossing per edge and sub-row, edge by edge.
-    edge = np.repeat(np.arange(len(counts)), counts)
-    row = np.arange(len(edge)) + (first - (np.cumsum(counts) - counts))[edge]
-    x = a[edge, 0] + (row - a[edge, 1]) * slope[edge]
-    # Crossings beyond the box's sides clip to them: an interval's part outside the box
-    # covers nothing, whatever the order of the crossings piled up there.
-    np.clip(x, 0.0, float(width), out=x)
-    # Walk each sub-row's crossings left to right (rows are 2 apart in this key, x spans
-    # at most ``width``). Every sub-row's windings sum to zero, so one running sum over
-    # all rows gives the winding number right of each crossing.
-    order = np.argsort(row * (width + 2.0) + x)
-    row, x = row[order], x[order]
-    winding = np.cumsum(np.where(rising, 1, -1)[edge[order]])
-    # +1 where the union is entered, -1 where it is left, 0 at crossings inside it.
-    step = np.diff((winding != 0).astype(np.int8), prepend=np.int8(0))
-    cross = np.flatnonzero(step)
-    row, x, step = row[cross], x[cross], step[cross].astype(np.float64)
-    # Pixel i's share of an interval [x_in, x_out] is clip(x_out - i, 0, 1) -
-    # clip(x_in - i, 0, 1): each crossing adds ``step`` to every pixel from floor(x) on
-    # (a running sum along the row) and takes ``step * frac(x)`` off pixel floor(x).
-    # Summing the sub-rows of a pixel row first makes the mean over its sub-rows.
-    column = np.floor(x)
-    flat = (row // n_sub) * (width + 1) + column.astype(np.int64)
-    size = height * (width + 1)
-    # Each row's steps sum to zero (it starts and ends outside), so one running sum over
-    # the flattened rows is the running sum along each row; as ``whole`` holds small
-    # integers, that sum is exact and leaves no residue right of the shape.
-    covered = np.cumsum(np.bincount(flat, weights=step, minlength=size))
-    covered -= np.bincount(flat, weights=step * (x - column), minlength=size)
-    covered *= 1.0 / n_sub
-    np.clip(covered, 0.0, 1.0, out=covered)
-    return covered.reshape(height, width + 1)[:, :width].astype(np.float32)
+    s = int(supersampling)
+    if not _bounds_overlap(rings):
+        coverage = _exact_coverage(rings, box, s)
+        if coverage is not None:
+            return coverage
+    return _sampled_coverage(rings, box, s * s)
+
+
+def _bounds_overlap(rings: list[NDArray[np.float64]]) -> bool:
+    """Whether the bounding boxes of any two rings share interior points."""
+    if len(rings) < 2:
+        return False
+    low = np.array([r.min(axis=0) for r in rings])
+    high = np.array([r.max(axis=0) for r in rings])
+    meet = np.all((low[:, None] < high[None]) & (low[None] < high[:, None]), axis=2)
+    return bool(np.any(np.triu(meet, k=1)))
+
+
+def _runs(counts: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """For runs of ``counts`` elements each: every element's run, and its place in it."""
+    owner = np.repeat(np.arange(len(counts)), counts)
+    return owner, np.arange(len(owner)) - (np.cumsum(counts) - counts)[owner]
+
+
+def _edges(rings: list[NDArray[np.float64]], box: Box, n_bands: int) -> tuple[NDArray, ...]:
+    """The rings' edges that are not horizontal, from their end of least y to the other.
+
+    Units: x in pixels from the box's left border (u0 - 0.5); y in bands from its top
+    border (v0 - 0.5), ``n_bands`` per pixel row, band r spanning [r, r + 1) with its
+    centre line at r + 0.5. Returns x0, y0, x1, y1 and ``down`` (whether the edge runs
+    towards +y in its ring's order).
+    """
+    u0, v0 = box[0], box[1]
+    grids = [np.column_stack([r[:, 0] - u0 + 0.5, (r[:, 1] - v0 + 0.5) * n_bands]) for r in rings]
+    a = np.concatenate(grids)
+    b = np.concatenate([np.roll(g, -1, axis=0) for g in grids])
+    down = b[:, 1] > a[:, 1]
+    start = np.where(down[:, None], a, b)
+    end = np.where(down[:, None], b, a)
+    keep = np.flatnonzero(end[:, 1] > start[:, 1])
+    return start[keep, 0], start[keep, 1], end[keep, 0], end[keep, 1], down[keep]
+
+
+def _centre_crossings(
+    x0: NDArray, y0: NDArray, x1: NDArray, y1: NDArray, down: NDArray, rows: int
+) -> tuple[NDArray, NDArray, NDArray]:
+    """Every crossing of an edge with a band's centre line, in order along each line.
+
+    An edge crosses line c when y0 <= c < y1 (half-open, so that each line meets each
+    closed ring in as many upward as downward crossings). Crossings at one x are ordered
+    by their x just below the line, so a vertex on a line is walked correctly.
+
+    Returns the line, x and winding number right of each crossing (one running sum over
+    all lines, which each sum to zero).
+    """
+    first = np.clip(np.ceil(y0 - 0.5), 0, rows).astype(np.int64)
+    counts = np.clip(np.ceil(y1 - 0.5), 0, rows).astype(np.int64) - first
+    edge, k = _runs(np.maximum(counts, 0))
+    line = first[edge] + k
+    slope = ((x1 - x0) / (y1 - y0))[edge]
+    x = x0[edge] + (line + 0.5 - y0[edge]) * slope
+    order = np.lexsort((slope, x, line))
+    winding = np.cumsum(np.where(down[edge[order]], 1, -1))
+    return line[order], x[order], winding
+
+
+def _exact_coverage(
+    rings: list[NDArray[np.float64]], box: Box, n_bands: int
+) -> NDArray[np.float32] | None:
+    """Exact coverage of positively oriented rings that do not overlap, or None.
+
+    None when a centre-line walk finds the winding number outside {0, -1}, which a
+    positively oriented ring that does not cross itself never reaches.
+    """
+    rows = (box[3] - box[1]) * n_bands
+    x0, y0, x1, y1, down = _edges(rings, box, n_bands)
+    winding = _centre_crossings(x0, y0, x1, y1, down, rows)[2]
+    if len(winding) and (winding.min() < -1 or winding.max() > 0):
+        return None
+    # Cut the edges at the band borders: one piece per edge and band it touches.
+    first = np.clip(np.floor(y0), 0, rows).astype(np.int64)
+    counts = np.clip(np.ceil(y1), 0, rows).astype(np.int64) - first
+    edge, k = _runs(np.maximum(counts, 0))
+    band = first[edge] + k
+    y0_e, rise = y0[edge], (y1 - y0)[edge]
+    y_low = np.maximum(y0_e, band)
+    y_high = np.minimum(y1[edge], band + 1.0)
+    run = (x1 - x0)[edge]
+    x_low = x0[edge] + (y_low - y0_e) / rise * run
+    x_high = x0[edge] + (y_high - y0_e) / rise * run
+    # The left side of a positively oriented ring runs towards -y: moving right, a piece
+    # running up enters the shape and adds its height, one running down leaves it.
+    height = (y_high - y_low) * np.where(down[edge], -1.0, 1.0)
+    return _accumulate(band, x_low, x_high, height, box, n_bands)
+
+
+def _sampled_coverage(
+    rings: list[NDArray[np.float64]], box: Box, n_rows: int
+) -> NDArray[np.float32]:
+    """Coverage of the union by the nonzero rule, on ``n_rows`` sub-rows per pixel row."""
+    rows = (box[3] - box[1]) * n_rows
+    line, x, winding = _centre_crossings(*_edges(rings, box, n_rows), rows)
+    # +1 where the union is entered, -1 where it is left, 0 at crossings inside it: a
+    # run of the union on a sub-row is a band-high piece at each end.
+    inside = (winding != 0).astype(np.int8)
+    step = np.diff(inside, prepend=np.int8(0)).astype(np.float64)
+    return _accumulate(line, x, x, step, box, n_rows)
+
+
+def _accumulate(
+    band: NDArray[np.int64],
+    x_low: NDArray[np.float64],
+    x_high: NDArray[np.float64],
+    height: NDArray[np.float64],
+    box: Box,
+    n_bands: int,
+) -> NDArray[np.float32]:
+    """Coverage from straight pieces, each within one band, of signed heights (in bands).
+
+    A piece adds ``height`` to every pixel of its pixel row right of it, and to the pixel
+    it lies in the part of ``height`` right of it (a trapezoid).
+    """
+    width, rows_px = box[2] - box[0], box[3] - box[1]
+    x_left, x_right = np.minimum(x_low, x_high), np.maximum(x_low, x_high)
+    # Pieces wholly right of the box add to no pixel of it.
+    live = np.flatnonzero((height != 0.0) & (x_left < width))
+    band, height, x_left, x_right = band[live], height[live], x_left[live], x_right[live]
+    # Cut the pieces at the column borders strictly inside them, within 0..width.
+    k_first = np.maximum(np.floor(x_left) + 1.0, 0.0)
+    k_last = np.minimum(np.ceil(x_right) - 1.0, float(width))
+    cuts = np.maximum(k_last - k_first + 1.0, 0.0).astype(np.int64)
+    piece, j = _runs(cuts + 1)
+    left = np.where(j == 0, x_left[piece], k_first[piece] + (j - 1))
+    right = np.where(j == cuts[piece], x_right[piece], k_first[piece] + j)
+    span = (x_right - x_left)[piece]
+    share = np.where(span > 0.0, (right - left) / np.where(span > 0.0, span, 1.0), 1.0)
+    weight = share * height[piece]
+    # Each sub-piece lies in one column, or wholly left of the box (covering the whole
+    # row) or right of it (covering none of it): clip its midpoint into [0, width].
+    middle = np.clip(0.5 * (left + right), 0.0, float(width))
+    column = np.floor(middle)
+    flat = band[piece] // n_bands * (width + 1) + column.astype(np.int64)
+    size = rows_px * (width + 1)
+    whole = np.bincount(flat, weights=weight, minlength=size).reshape(rows_px, width + 1)
+    part = np.bincount(flat, weights=weight * (middle - column), minlength=size)
+    covered = np.cumsum(whole, axis=1, dtype=np.float64)
+    covered -= part.reshape(rows_px, width + 1)
+    covered *= 1.0 / n_bands
+    covered[covered < _ROUNDING] = 0.0
+    np.minimum(covered, 1.0, out=covered)
+    return covered[:, :width].astype(np.float32)

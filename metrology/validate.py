@@ -1,0 +1,394 @@
+"""Validation against rendered ground truth: where the paper's method breaks, and ours not.
+
+A preset scene is rendered with exact truth, its camera calibrated from
+rendered checkerboard views (the calibration stage, as a user would), and the scene
+measured in ``both`` modes with that camera model. Errors are tabulated per
+quantity and per band of bending angle, with the honesty of the reported
+uncertainty: the share of frames with ``|error| <= U`` (k = 2) and the ratio
+of the median U to the median ``|error|``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ANGLE_BANDS",
+    "TARGETS",
+    "QuantityErrors",
+    "ValidationReport",
+    "evaluate",
+    "format_validation_table",
+    "run_validation",
+]
+
+#: Bands of |theta_tip| (degrees) in the table.
+ANGLE_BANDS = ((0.0, 30.0), (30.0, 90.0), (90.0, 180.0), (180.0, 300.01))
+
+#: (truth column, measured column, uncertainty column or None, label).
+_FULL_PAIRS = (
+    ("tip_x_mm", "tip_x_mm", "tip_x_mm_u", "tip x (mm)"),
+    ("tip_y_mm", "tip_y_mm", "tip_y_mm_u", "tip y (mm)"),
+    ("displacement_mm", "displacement_mm", "displacement_mm_u", "displacement (mm)"),
+    ("deflection_mm", "deflection_mm", "deflection_mm_u", "deflection (mm)"),
+    ("axial_mm", "axial_mm", "axial_mm_u", "axial (mm)"),
+    ("theta_tip_deg", "theta_tip_deg", "theta_tip_deg_u", "theta_tip (deg)"),
+    ("chord_angle_deg", "chord_angle_deg", "chord_angle_deg_u", "chord angle (deg)"),
+    ("arc_length_mm", "arc_length_mm", "arc_length_mm_u", "arc length (mm)"),
+    (
+        "mean_curvature_per_mm",
+        "mean_curvature_per_mm",
+        "mean_curvature_per_mm_u",
+        "mean curvature (1/mm)",
+    ),
+    ("tip_path_mm", "tip_path_mm", "tip_path_mm_u", "tip path (mm)"),
+)
+_PAPER_PAIRS = (
+    ("displacement_mm", "paper_displacement_mm", None, "displacement (mm)"),
+    ("chord_angle_deg", "paper_angle_deg", None, "chord angle (deg)"),
+)
+
+#: Accuracy targets of ``full`` mode.
+TARGETS = {
+    "tip_position_rms_mm": 0.02,
+    "theta_tip_max_abs_deg": 0.5,
+    "arc_length_max_rel": 0.003,
+    "mean_curvature_max_rel_30deg": 0.02,
+    "coverage_min": 0.90,
+    "median_u_over_error_max": 3.0,
+}
+
+
+@dataclass(frozen=True)
+class QuantityErrors:
+    """Errors of one quantity over frames (``measured - true``).
+
+    Attributes
+    ----------
+    label : str
+    mode : {'paper', 'full'}
+    theta_deg : (N,) ndarray
+        True theta_tip of each frame.
+    error : (N,) ndarray
+        NaN where the frame gave no number.
+    expanded_u : (N,) ndarray or None
+        U = 2u where the mode reports it.
+    """
+
+    label: str
+    mode: str
+    theta_deg: np.ndarray
+    error: np.ndarray
+    expanded_u: np.ndarray | None
+
+    def select(self, low: float, high: float) -> np.ndarray:
+        """Mask of frames with ``low <= |theta| < high``."""
+        angle = np.abs(self.theta_deg)
+        return (angle >= low) & (angle < high)
+
+    def summary(self, mask: np.ndarray | None = None) -> dict[str, float]:
+        """N measured, missing, RMS, max |error|, coverage and median U / median |error|."""
+        mask = np.ones(self.error.shape, bool) if mask is None else mask
+        error = self.error[mask]
+        finite = np.isfinite(error)
+        result = {
+            "n": int(finite.sum()),
+            "missing": int((~finite).sum()),
+            "rms": float(np.sqrt(np.mean(error[finite] ** 2))) if finite.any() else math.nan,
+            "max_abs": float(np.max(np.abs(error[finite]))) if finite.any() else math.nan,
+            "coverage": math.nan,
+            "u_ratio": math.nan,
+        }
+        if self.expanded_u is not None and finite.any():
+            u = self.expanded_u[mask][finite]
+            result["coverage"] = float(np.mean(np.abs(error[finite]) <= u))
+            median_error = float(np.median(np.abs(error[finite])))
+            result["u_ratio"] = (
+                float(np.median(u)) / median_error if median_error > 0 else math.inf
+            )
+        return result
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """A validation run.
+
+    Attributes
+    ----------
+    quantities : list of QuantityErrors
+    checks : dict of str to (float, float, bool)
+        Target name to (measured, target, passed).
+    table : str
+        The printed table.
+    out_dir : Path
+    plot : Path or None
+    """
+
+    quantities: list[QuantityErrors]
+    checks: dict[str, tuple[float, float, bool]]
+    table: str
+    out_dir: Path
+    plot: Path | None
+
+
+def _read(path: Path) -> dict[str, np.ndarray]:
+    with path.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    columns: dict[str, np.ndarray] = {}
+    for key in rows[0]:
+        values = []
+        for row in rows:
+            try:
+                values.append(float(row[key]) if row[key] != "" else math.nan)
+            except ValueError:
+                values.append(math.nan)
+        columns[key] = np.asarray(values)
+    return columns
+
+
+def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErrors], dict]:
+    """Errors of every quantity of both modes, and the targets' checks.
+
+    Parameters
+    ----------
+    truth_csv : Path
+        The renderer's ``truth.csv``.
+    measurements_csv : Path
+        A ``both``-mode ``measurements.csv`` of the same scene.
+
+    Returns
+    -------
+    quantities : list of QuantityErrors
+    checks : dict of str to (measured, target, passed)
+    """
+    truth = _read(truth_csv)
+    measured = _read(measurements_csv)
+    frames = measured["frame"].astype(int)
+    order = {int(f): i for i, f in enumerate(truth["frame"].astype(int))}
+    index = np.array([order[f] for f in frames])
+    theta = truth["theta_tip_deg"][index]
+    quantities = []
+    for mode, pairs in (("paper", _PAPER_PAIRS), ("full", _FULL_PAIRS)):
+        for true_key, measured_key, u_key, label in pairs:
+            if measured_key not in measured:
+                continue
+            error = measured[measured_key] - truth[true_key][index]
+            expanded = 2.0 * measured[u_key] if u_key is not None else None
+            quantities.append(QuantityErrors(label, mode, theta, error, expanded))
+
+    def full(label: str) -> QuantityErrors:
+        return next(q for q in quantities if q.mode == "full" and q.label == label)
+
+    checks: dict[str, tuple[float, float, bool]] = {}
+    if any(q.mode == "full" for q in quantities):
+        ex, ey = full("tip x (mm)").error, full("tip y (mm)").error
+        tip = float(np.sqrt(np.nanmean(ex**2 + ey**2)))
+        checks["tip position RMS (mm)"] = (tip, TARGETS["tip_position_rms_mm"])
+        checks["theta_tip max |error| (deg)"] = (
+            float(np.nanmax(np.abs(full("theta_tip (deg)").error))),
+            TARGETS["theta_tip_max_abs_deg"],
+        )
+        arc = full("arc length (mm)").error / truth["arc_length_mm"][index]
+        checks["arc length max |error| (relative)"] = (
+            float(np.nanmax(np.abs(arc))),
+            TARGETS["arc_length_max_rel"],
+        )
+        curved = np.abs(theta) >= 30.0
+        if curved.any():
+            rel = full("mean curvature (1/mm)").error / truth["mean_curvature_per_mm"][index]
+            checks["mean curvature max |error| (relative, |theta| >= 30 deg)"] = (
+                float(np.nanmax(np.abs(rel[curved]))),
+                TARGETS["mean_curvature_max_rel_30deg"],
+            )
+        for q in quantities:
+            if q.mode != "full" or q.expanded_u is None:
+                continue
+            summary = q.summary()
+            checks[f"{q.label}: share |error| <= U"] = (
+                summary["coverage"],
+                TARGETS["coverage_min"],
+            )
+            checks[f"{q.label}: median U / median |error|"] = (
+                summary["u_ratio"],
+                TARGETS["median_u_over_error_max"],
+            )
+    marked = {}
+    for name, (value, target) in checks.items():
+        passed = value >= target if "share" in name else value <= target
+        marked[name] = (value, target, bool(passed))
+    return quantities, marked
+
+
+def format_validation_table(quantities: list[QuantityErrors], checks: dict) -> str:
+    """Errors per quantity and angle band, paper and full side by side, then the checks."""
+    bands = [f"{low:.0f}-{min(high, 300):.0f}" for low, high in ANGLE_BANDS]
+    header = f"{'quantity':<24}{'mode':<7}" + "".join(f"{b + ' deg':>14}" for b in bands)
+    header += f"{'all: RMS':>11}{'max':>9}{'|e|<=U':>8}{'U/|e|':>7}"
+    lines = [
+        "RMS error (measured - true) per band of |theta_tip|; 'n/a' = no number",
+        header,
+        "-" * len(header),
+    ]
+    order = sorted(quantities, key=lambda q: (q.label, q.mode != "paper"))
+    for q in order:
+        cells = []
+        for low, high in ANGLE_BANDS:
+            summary = q.summary(q.select(low, high))
+            if summary["n"] == 0:
+                cells.append(f"{'n/a':>14}")
+            else:
+                missing = f" ({summary['missing']} miss)" if summary["missing"] else ""
+                cells.append(
+                    f"{summary['rms']:>14.4g}"
+                    if not missing
+                    else f"{summary['rms']:>7.3g}{missing:>7}"[:14].rjust(14)
+                )
+        total = q.summary()
+        coverage = "" if math.isnan(total["coverage"]) else f"{100 * total['coverage']:.0f}%"
+        ratio = "" if math.isnan(total["u_ratio"]) else f"{total['u_ratio']:.1f}"
+        lines.append(
+            f"{q.label:<24}{q.mode:<7}"
+            + "".join(cells)
+            + f"{total['rms']:>11.4g}{total['max_abs']:>9.3g}{coverage:>8}{ratio:>7}"
+        )
+    lines += ["", "targets (full mode):"]
+    for name, (value, target, passed) in checks.items():
+        lines.append(
+            f"  {'PASS' if passed else 'FAIL'}  {name}: {value:.4g} (target "
+            f"{'>=' if 'share' in name else '<='} {target:g})"
+        )
+    return "\n".join(lines)
+
+
+def plot_errors(quantities: list[QuantityErrors], path: Path) -> Path:
+    """Error against true theta_tip for displacement and chord angle, both modes, and
+    full mode's theta_tip, tip position and arc length, with U bands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = ["displacement (mm)", "chord angle (deg)", "theta_tip (deg)", "arc length (mm)"]
+    figure, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8))
+    for axis, label in zip(axes, panels, strict=True):
+        for q in quantities:
+            if q.label != label:
+                continue
+            order = np.argsort(q.theta_deg)
+            style = {"paper": ("tab:red", "paper mode"), "full": ("tab:blue", "full mode")}
+            colour, name = style[q.mode]
+            axis.plot(
+                q.theta_deg[order],
+                q.error[order],
+                "o-",
+                color=colour,
+                markersize=3,
+                linewidth=0.8,
+                label=name,
+            )
+            if q.expanded_u is not None:
+                axis.fill_between(
+                    q.theta_deg[order],
+                    -q.expanded_u[order],
+                    q.expanded_u[order],
+                    color=colour,
+                    alpha=0.15,
+                    label="full mode U (k = 2)",
+                )
+        axis.axhline(0.0, color="0.3", linewidth=0.8)
+        axis.set_xlabel("true theta_tip (deg)")
+        axis.set_ylabel(f"error of {label}")
+        axis.set_yscale("symlog", linthresh=0.01 if "mm" in label else 0.1)
+        axis.grid(alpha=0.3)
+        axis.legend(frameon=False, fontsize=8)
+    figure.suptitle("measured - true against bending angle")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return Path(path)
+
+
+def run_validation(
+    out_dir: Path,
+    *,
+    preset: str = "sweep",
+    n_frames: int | None = None,
+    scale_px_per_mm: float | None = None,
+    seed: int = 0,
+    calibration_views: int = 20,
+    on_step: Callable[[str, int | None], None] | None = None,
+    on_frame: Callable[[], None] | None = None,
+    plot: bool = True,
+) -> ValidationReport:
+    """Render a preset, calibrate its camera, measure both modes, compare with the truth.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Receives ``scene/``, ``calibration/``, ``measured/``, ``validation.txt``
+        and ``errors.png``; must not exist or be empty.
+    preset : str
+        Scene preset (``'sweep'``, ``'large-angle'``, ``'paper'``).
+    n_frames, scale_px_per_mm, seed
+        Passed to :func:`metrology.synth.make_preset`.
+    calibration_views : int
+        Checkerboard views rendered and calibrated.
+    on_step, on_frame : callable, optional
+        Progress callbacks.
+    plot : bool
+        Write ``errors.png``.
+
+    Returns
+    -------
+    ValidationReport
+    """
+    from calibration.model import load_camera_model
+    from metrology.demo import calibrate_scene_camera
+    from metrology.frames import open_frames
+    from metrology.full import FullParameters
+    from metrology.pipeline import MeasureSettings, run_measurement
+    from metrology.results import prepare_output_folder
+    from metrology.synth import make_preset, write_scene
+    from metrology.undistortion import FrameUndistorter
+
+    step = on_step or (lambda description, total: None)
+    tick = on_frame or (lambda: None)
+    out_dir = prepare_output_folder(Path(out_dir), overwrite=False, marker="validation.txt")
+    spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
+    step(f"render {preset}", spec.n_frames)
+    scene = write_scene(spec, out_dir / "scene", progress=lambda done, total: tick())
+    step("calibrate", None)
+    camera_path = calibrate_scene_camera(spec, out_dir / "calibration", n_views=calibration_views)
+    camera = load_camera_model(camera_path)
+    source = open_frames(scene.folder, fps=spec.fps)
+    settings = MeasureSettings(
+        mode="both",
+        full=FullParameters(
+            circle_offset_mm=spec.background_offset_mm,
+            camera_distance_mm=spec.distance_mm,
+            blur_sigma_px=max(spec.blur_sigma_px, 0.5),
+        ),
+        camera=camera,
+        preprocess=FrameUndistorter(camera, model_path=camera_path),
+    )
+    step("measure (paper and full)", len(source))
+    summary = run_measurement(
+        source, out_dir / "measured", settings, progress=lambda measured: tick()
+    )
+    quantities, checks = evaluate(scene.truth_csv, summary.out_dir / "measurements.csv")
+    table = format_validation_table(quantities, checks)
+    heading = (
+        f"validation on '{preset}': {spec.n_frames} frames, {spec.image_width_px}x"
+        f"{spec.image_height_px} px, {spec.fx_px / spec.distance_mm:.2f} px/mm at the strip, "
+        f"camera calibrated from {calibration_views} rendered checkerboard views\n"
+    )
+    table = heading + table
+    (out_dir / "validation.txt").write_text(table + "\n")
+    figure = plot_errors(quantities, out_dir / "errors.png") if plot else None
+    return ValidationReport(quantities, checks, table, out_dir, figure)
