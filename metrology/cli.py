@@ -183,6 +183,15 @@ def _register_measure(subparsers) -> None:
         help="clamp point in pixels, when the strip does not enter through the top edge",
     )
     full.add_argument(
+        "--monte-carlo",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also propagate the uncertainties by N Monte Carlo draws per frame (adds "
+        "<column>_u_mc columns; slow: about 4 ms a draw)",
+    )
+    full.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo draws")
+    full.add_argument(
         "--blur-sigma-px",
         type=float,
         default=1.0,
@@ -262,6 +271,8 @@ def _run_measure(args: argparse.Namespace) -> int:
         camera=camera,
         reference_index=args.reference,
         preprocess=preprocess,
+        monte_carlo=args.monte_carlo,
+        seed=args.seed,
     )
     with _progress_bar(len(source) or None, "measure") as bar:
         summary = run_measurement(

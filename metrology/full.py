@@ -213,6 +213,9 @@ class FullResult:
     shape: ShapeFit | None = None
     centerline: CenterlinePx | None = None
     n_fragments: int = 0
+    body_mm: np.ndarray | None = field(default=None, repr=False)
+    tip_raw_mm: np.ndarray | None = field(default=None, repr=False)
+    u_tip_along_mm: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -424,7 +427,7 @@ def measure_full_frame(
 
     The tip path is not known from one frame: ``tip_path_mm`` is left NaN here
     and filled in by the caller, which sees the frames in order
-    (:func:`accumulate_tip_path`).
+    (:class:`TipPath`).
 
     Parameters
     ----------
@@ -572,6 +575,9 @@ def measure_full_frame(
         tip_mm=tip,
         tip_cov_mm2=tip_cov,
         tip_tangent=tangent,
+        body_mm=body,
+        tip_raw_mm=tip_raw_mm,
+        u_tip_along_mm=u_along_mm,
         shape=shape,
         centerline=centerline,
         n_fragments=strip.n_fragments,
@@ -649,3 +655,116 @@ class TipPath:
         self.tips, self.covariances = [tip], [covariance]
         variance = self._settled_variance + float(direction @ covariance @ direction)
         return self.length_mm, math.sqrt(max(variance, 0.0))
+
+
+#: Quantities the Monte Carlo propagation samples (the tip path needs the frames'
+#: sequence and is left out).
+MONTE_CARLO_QUANTITIES = tuple(name for name in FULL_QUANTITIES if name != "tip_path_mm")
+
+
+def _shape_quantities(shape: ShapeFit, tip0: np.ndarray, phi0: float) -> dict[str, float]:
+    """The scalar quantities of one fitted shape (no uncertainties)."""
+    tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
+    displacement = tip - tip0
+    axis = np.array([math.sin(phi0), math.cos(phi0)])
+    axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
+    cross = tip0[0] * tip[1] - tip0[1] * tip[0]
+    mean_k = shape.theta_tip_rad / shape.length_mm
+    return {
+        "tip_x_mm": float(tip[0]),
+        "tip_y_mm": float(tip[1]),
+        "displacement_mm": float(np.hypot(*displacement)),
+        "deflection_mm": float(displacement @ axis_normal),
+        "axial_mm": float(displacement @ axis),
+        "theta_tip_deg": math.degrees(shape.theta_tip_rad),
+        "chord_angle_deg": math.degrees(math.atan2(abs(cross), float(tip0 @ tip))),
+        "arc_length_mm": shape.length_mm,
+        "mean_curvature_per_mm": mean_k,
+        "max_curvature_per_mm": shape.max_curvature_per_mm,
+        "radius_mm": 1.0 / mean_k if mean_k != 0 else math.inf,
+    }
+
+
+def monte_carlo_uncertainties(
+    result: FullResult,
+    reference: FullReference,
+    *,
+    parameters: FullParameters,
+    n_samples: int,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """Standard uncertainties of one frame's quantities by sampling the same model.
+
+    Each draw perturbs every input of the first-order budget by its own
+    distribution and measures again: the points across the curve by Gaussian
+    noise with the residuals' autocorrelation, the tip along the strip (its
+    localisation and the end model, the latter shared with T(0)), the clamp,
+    the scale, and T(0) by its covariance; the shape is then fitted anew.
+
+    Parameters
+    ----------
+    result : FullResult
+        A measured frame (``result.shape`` not None).
+    reference : FullReference
+    parameters : FullParameters
+    n_samples : int
+        Draws.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    dict of str to float
+        ``<quantity>_u_mc`` for each of :data:`MONTE_CARLO_QUANTITIES`.
+    """
+    if result.shape is None or result.body_mm is None:
+        return {f"{name}_u_mc": math.nan for name in MONTE_CARLO_QUANTITIES}
+    shape, body, tip_raw = result.shape, result.body_mm, result.tip_raw_mm
+    s = reference.scale.scale_px_per_mm
+    u_s = reference.scale.u_scale_px_per_mm
+    n = body.shape[0] - 1
+    # Normals of the fit at the body points (all but the clamp).
+    chord = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(body, axis=0).T))])
+    phi_at = np.interp(chord[1:], shape.s_mm, shape.phi_rad)
+    normals = np.column_stack([np.cos(phi_at), -np.sin(phi_at)])
+    correlation = np.zeros(n)
+    correlation[0] = 1.0
+    rho = list(shape.noise_correlation)[: n - 1]
+    correlation[1 : 1 + len(rho)] = rho
+    from scipy.linalg import toeplitz
+
+    # A truncated autocorrelation need not be positive definite: drop the negative
+    # eigenvalues (they are small) to get a valid factor.
+    eigenvalues, eigenvectors = np.linalg.eigh(toeplitz(correlation))
+    factor = eigenvectors * np.sqrt(np.clip(eigenvalues, 0.0, None))
+    tangent = result.tip_tangent
+    tangent0 = reference.tip0_tangent
+    u_end = END_MODEL_PX / s
+    u_clamp = reference.u_clamp_px / s
+    u_cal = reference.u_calibration_px / s
+    cov0 = reference.tip0_cov_mm2
+    chol0 = np.linalg.cholesky(cov0 + 1e-18 * np.eye(2))
+    draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
+    for _ in range(n_samples):
+        noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
+        points = body.copy()
+        points[1:] += noise[:, None] * normals
+        points[1:] += u_cal * rng.standard_normal((n, 2)) / math.sqrt(max(n, 1))
+        shift = u_clamp * rng.standard_normal(2)
+        points[1:] += shift
+        end = u_end * rng.standard_normal()
+        tip = tip_raw + shift + (result.u_tip_along_mm * rng.standard_normal() + end) * tangent
+        tip0 = reference.tip0_mm + chol0 @ rng.standard_normal(2) + end * tangent0
+        ratio = s / (s + u_s * rng.standard_normal())
+        try:
+            sample = fit_shape(
+                points * ratio, tip_mm=tip * ratio, knot_spacing_mm=parameters.knot_spacing_mm
+            )
+        except MetrologyError:
+            continue
+        values = _shape_quantities(sample, tip0 * ratio, reference.phi0_rad)
+        for name in MONTE_CARLO_QUANTITIES:
+            draws[name].append(values[name])
+    return {
+        f"{name}_u_mc": float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+        for name, values in draws.items()
+    }

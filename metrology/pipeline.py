@@ -25,12 +25,14 @@ from metrology.errors import FrameSourceError, MetrologyError, ReferenceFrameErr
 from metrology.frames import Frame, FrameSource
 from metrology.full import (
     FULL_QUANTITIES,
+    MONTE_CARLO_QUANTITIES,
     FullParameters,
     FullReference,
     FullResult,
     TipPath,
     full_reference,
     measure_full_frame,
+    monte_carlo_uncertainties,
 )
 from metrology.paper import PaperParameters, PaperReference, measure_paper_frame, paper_reference
 from metrology.results import CsvRowWriter, prepare_output_folder, write_json
@@ -61,13 +63,21 @@ def _full_columns() -> tuple[str, ...]:
     return (*columns, "tip_u_px", "tip_v_px", "strip_fragments")
 
 
-def columns_for(mode: str) -> tuple[str, ...]:
+def columns_for(mode: str, *, monte_carlo: bool = False) -> tuple[str, ...]:
     """Columns of ``measurements.csv`` in a mode, in order."""
+    extra = tuple(f"{name}_u_mc" for name in MONTE_CARLO_QUANTITIES) if monte_carlo else ()
     if mode == "paper":
         return _FRAME_COLUMNS + _PAPER_COLUMNS
     if mode == "full":
-        return _FRAME_COLUMNS + _full_columns()
-    return (*_FRAME_COLUMNS, "paper_status", "full_status", *_PAPER_COLUMNS, *_full_columns())
+        return _FRAME_COLUMNS + _full_columns() + extra
+    return (
+        *_FRAME_COLUMNS,
+        "paper_status",
+        "full_status",
+        *_PAPER_COLUMNS,
+        *_full_columns(),
+        *extra,
+    )
 
 
 #: Columns of ``measurements.csv`` in ``paper`` mode.
@@ -96,6 +106,11 @@ class MeasureSettings:
     preprocess : callable or None
         Applied to every decoded image before ``paper`` mode measures it (e.g.
         lens undistortion); None measures frames as decoded.
+    monte_carlo : int
+        Draws of the Monte Carlo propagation per frame in ``full`` mode (0: none);
+        adds ``<quantity>_u_mc`` columns beside the first-order ``_u``.
+    seed : int
+        Seed of the Monte Carlo draws.
     """
 
     mode: str = "paper"
@@ -104,8 +119,14 @@ class MeasureSettings:
     camera: Any = None
     reference_index: int | None = None
     preprocess: Callable[[np.ndarray], np.ndarray] | None = None
+    monte_carlo: int = 0
+    seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.monte_carlo < 0 or (self.monte_carlo == 1):
+            raise MetrologyError(
+                f"--monte-carlo {self.monte_carlo}: expected 0 (off) or at least 2 draws"
+            )
         if self.mode not in MODES:
             raise MetrologyError(f"mode {self.mode!r}: expected one of {', '.join(MODES)}")
 
@@ -119,7 +140,12 @@ class MeasureSettings:
 
     def as_record(self) -> dict[str, Any]:
         """The settings as JSON-ready data."""
-        record: dict[str, Any] = {"mode": self.mode, "reference_index": self.reference_index}
+        record: dict[str, Any] = {
+            "mode": self.mode,
+            "reference_index": self.reference_index,
+            "monte_carlo_draws": self.monte_carlo,
+            "seed": self.seed,
+        }
         if self.uses_paper:
             record["paper"] = asdict(self.paper)
             record["paper_preprocess"] = _describe(self.preprocess)
@@ -230,6 +256,7 @@ def measure_frames(
     MeasuredFrame
     """
     path = TipPath()
+    rng = np.random.default_rng(settings.seed)
     reference_scale = references.full.scale if references.full is not None else None
     for frame in source:
         row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
@@ -271,6 +298,16 @@ def measure_frames(
                     float(v) for v in full_result.centerline.tip_px
                 )
             values["strip_fragments"] = full_result.n_fragments
+            if settings.monte_carlo:
+                values.update(
+                    monte_carlo_uncertainties(
+                        full_result,
+                        references.full,
+                        parameters=settings.full,
+                        n_samples=settings.monte_carlo,
+                        rng=rng,
+                    )
+                )
             row.update(values)
             statuses.append(full_result.status)
             if full_result.message:
@@ -477,7 +514,10 @@ def run_measurement(
     clock = time.perf_counter()
     writers: list[CsvRowWriter] = []
     try:
-        measurements = CsvRowWriter(out_dir / "measurements.csv", columns_for(settings.mode))
+        measurements = CsvRowWriter(
+            out_dir / "measurements.csv",
+            columns_for(settings.mode, monte_carlo=settings.monte_carlo > 0),
+        )
         writers.append(measurements)
         curvature = centerlines = None
         if settings.uses_full:

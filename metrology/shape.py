@@ -52,6 +52,10 @@ class ShapeFit:
         RMS distance of the measured points from the fit.
     n_points : int
         Points fitted.
+    noise_sigma_mm : float
+        Localisation noise of one point used in the propagation.
+    noise_correlation : tuple of float
+        Its autocorrelation at lags 1, 2, ... (the residuals').
     """
 
     s_mm: np.ndarray
@@ -68,6 +72,8 @@ class ShapeFit:
     u_max_curvature_per_mm: float
     residual_rms_mm: float
     n_points: int
+    noise_sigma_mm: float = 0.0
+    noise_correlation: tuple[float, ...] = ()
 
     def resample(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """``(s, kappa)`` at ``n`` equally spaced arc lengths from 0 to L."""
@@ -262,4 +268,6 @@ def fit_shape(
         u_max_curvature_per_mm=u_kappa_max,
         residual_rms_mm=residual_rms,
         n_points=int(points.shape[0]),
+        noise_sigma_mm=float(sigma),
+        noise_correlation=tuple(correlation),
     )

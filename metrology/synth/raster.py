@@ -11,12 +11,13 @@ This module integrates the area instead, as scanline font rasterisers do. Every 
 cut into pieces that each lie in one cell (a pixel column by one of ``s`` bands of a
 pixel row); a piece adds its signed height to every cell right of it, and to its own
 cell the part of that height right of it (a trapezoid). A running sum along each row
-gives each pixel's covered area: exact (to rounding, about 1e-12 of a pixel) at any edge
-position, slope or vertex, for one polygon that does not cross itself or for polygons
-whose bounding boxes are disjoint.
+gives each pixel's covered area: exact (to float64 rounding, about 1e-12 of a pixel,
+before the float32 output) at any edge position, slope or vertex, for one polygon that
+does not cross itself or for polygons whose bounding boxes are disjoint.
 
-That sum counts area twice where polygons overlap, so overlaps take a second, sampled
-path that applies the nonzero winding rule: ``s^2`` sub-rows per pixel row, each a
+That sum counts area twice where polygons overlap, so overlapping bounding boxes (and a
+polygon found crossing itself on the bands' centre lines) take a second, sampled path
+that applies the nonzero winding rule: ``s^2`` sub-rows per pixel row, each a
 horizontal line at its centre along which the covered length of every pixel is exact (a
 1-D box filter over the runs between winding crossings). Vertical and slanted edges
 stay exact there; the coverage is resolved to ``1 / s^2`` px in y, where an edge bends
@@ -93,9 +94,9 @@ def polygon_coverage(
 ) -> NDArray[np.float32]:
     """Fraction of each pixel of ``box`` inside the union of ``polygons_px``.
 
-    The exact area (to about 1e-12), unless polygons overlap: then the union is resolved
-    on ``supersampling^2`` sub-rows per pixel row, each exact in x (see the module
-    docstring).
+    The exact area (up to float32 rounding of the result), unless the polygons'
+    bounding boxes overlap: then the union is resolved on ``supersampling^2`` sub-rows
+    per pixel row, each exact in x (see the module docstring).
 
     Parameters
     ----------
@@ -107,7 +108,8 @@ def polygon_coverage(
         Pixel box (u0, v0, u1, v1) to rasterise.
     supersampling : int
         s >= 1: the exact path cuts each pixel row into s bands (which changes only the
-        rounding); where polygons overlap, each pixel row is sampled at s^2 sub-rows.
+        rounding); where bounding boxes overlap, each pixel row is sampled at s^2
+        sub-rows.
 
     Returns
     -------
