@@ -498,8 +498,117 @@ def _run_demo(args: argparse.Namespace) -> int:
     print(report.table)
     print(
         f"\nscene: {report.scene_dir}\nmeasurements: {report.measurements_csv}\n"
-        f"plot: {report.plot}"
+        f"plots: {report.plot}, {report.large_angle_plot}"
     )
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- validate
+
+
+def _register_validate(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "validate",
+        summary="measure a rendered scene with exact truth; tabulate both modes' errors",
+        example=(
+            "  ipmc validate\n"
+            "  ipmc validate --preset large-angle --out validation-large\n"
+            "  ipmc validate --preset sweep --frames 61 --scale-px-per-mm 15\n"
+            "renders the scene, calibrates its camera from rendered checkerboard views,\n"
+            "measures in paper and full mode, prints errors per quantity and per band of\n"
+            "bending angle with the targets, and writes DIR/validation.txt and errors.png"
+        ),
+    )
+    parser.add_argument("--preset", choices=SCENE_PRESETS, default="sweep", help="scene to render")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("ipmc-validation"),
+        help="output folder (must not exist or be empty)",
+    )
+    parser.add_argument("--frames", type=int, default=None, help="frames to render")
+    parser.add_argument(
+        "--scale-px-per-mm",
+        type=float,
+        default=None,
+        help="sample-plane scale of the render (default 12.5)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the render")
+    parser.add_argument(
+        "--calibration-views",
+        type=int,
+        default=20,
+        help="checkerboard views rendered for the calibration",
+    )
+    parser.set_defaults(func=_run_validate)
+
+
+def _run_validate(args: argparse.Namespace) -> int:
+    from metrology.validate import run_validation
+
+    with _progress_bar(None, "validate") as bar:
+
+        def step(description: str, total: int | None) -> None:
+            bar.set_description(description)
+            bar.reset(total=total)
+
+        report = run_validation(
+            args.out,
+            preset=args.preset,
+            n_frames=args.frames,
+            scale_px_per_mm=args.scale_px_per_mm,
+            seed=args.seed,
+            calibration_views=args.calibration_views,
+            on_step=step,
+            on_frame=lambda: bar.update(),
+        )
+    print(report.table)
+    print(f"\nwrote {report.out_dir / 'validation.txt'} and {report.plot}")
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- threshold
+
+
+def _register_threshold(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "threshold",
+        summary="show a frame's grey-level histogram and the suggested threshold",
+        example=(
+            "  ipmc threshold clip.mp4\n"
+            "  ipmc threshold frames/ --frame 10 --plot histogram.png\n"
+            "prints Otsu's threshold (full mode's default), the paper's 120, and the\n"
+            "grey levels of the background, the circle and the strip"
+        ),
+    )
+    parser.add_argument("source", help="video file, folder of images, or a quoted glob")
+    parser.add_argument("--frame", type=int, default=0, help="source index of the frame")
+    parser.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        help="write the histogram with the thresholds to this PNG or SVG",
+    )
+    parser.add_argument("--roi", default=None, metavar="X,Y,W,H", help="crop first")
+    parser.set_defaults(func=_run_threshold)
+
+
+def _run_threshold(args: argparse.Namespace) -> int:
+    from metrology.errors import MetrologyError
+    from metrology.frames import open_frames, parse_roi
+    from metrology.thresholds import threshold_report
+
+    source = open_frames(args.source, roi=parse_roi(args.roi) if args.roi else None)
+    frame = source.read(args.frame)
+    if frame.image is None:
+        raise MetrologyError(f"frame {args.frame} ({frame.name}): {frame.error}")
+    report = threshold_report(frame.image, plot_path=args.plot)
+    print(f"frame {frame.index} ({frame.name})")
+    print(report.text)
+    if args.plot is not None:
+        print(f"wrote {args.plot}")
     return EXIT_OK
 
 
@@ -527,6 +636,8 @@ def build_parser() -> argparse.ArgumentParser:
     _register_compare(subparsers)
     _register_synth(subparsers)
     _register_demo(subparsers)
+    _register_validate(subparsers)
+    _register_threshold(subparsers)
     from calibration.cli import register as register_calibration
 
     register_calibration(subparsers)

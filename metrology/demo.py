@@ -1,8 +1,10 @@
 """The demo: render the ``paper`` scene, calibrate its camera, measure, compare with the truth.
 
 The scene is measured twice in ``paper`` mode, on the frames as rendered and on
-frames undistorted with the camera model calibrated from rendered ChArUco
-views of the same camera.
+frames undistorted with the camera model calibrated from rendered checkerboard
+views of the same camera. Then the ``sweep`` scene (0 to 300 degrees) is
+measured in both modes, to show where the paper's method breaks and ``full``
+mode does not.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ class DemoReport:
         The rendered scene and the measurement folder.
     measurements_csv, plot : Path
         The measured table and the plot of measured over true.
+    large_angle_plot : Path or None
+        Errors against bending angle on the ``sweep`` scene, both modes.
     """
 
     table: str
@@ -45,6 +49,7 @@ class DemoReport:
     measure_dir: Path
     measurements_csv: Path
     plot: Path
+    large_angle_plot: Path | None = None
 
 
 def format_error_table(rows: dict[str, ComparisonStats], *, title: str) -> str:
@@ -167,8 +172,36 @@ def run_demo(
             f"true at the strip {true_scale:.4f}"
         ),
     )
+    step("large-angle sweep (paper and full mode)", None)
+    from metrology.validate import format_validation_table, run_validation
+
+    sweep = run_validation(
+        out / "large-angle",
+        preset="sweep",
+        camera_path=camera_path,
+        on_frame=tick,
+        plot=True,
+    )
+    sweep_table = format_validation_table(
+        sweep.quantities,
+        {},
+        labels=(
+            "displacement (mm)",
+            "chord angle (deg)",
+            "theta_tip (deg)",
+            "arc length (mm)",
+            "tip x (mm)",
+            "tip y (mm)",
+        ),
+    )
+    table += (
+        "\n\nlarge angles: the 'sweep' scene, 0 to 300 degrees, measured in both modes with "
+        "the camera model\n" + sweep_table
+    )
     (out / "errors.txt").write_text(table + "\n")
-    return DemoReport(table, stats, scene.folder, summary.out_dir, measurements_csv, plot)
+    return DemoReport(
+        table, stats, scene.folder, summary.out_dir, measurements_csv, plot, sweep.plot
+    )
 
 
 def calibrate_scene_camera(

@@ -201,9 +201,10 @@ def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErro
         )
         curved = np.abs(theta) >= 30.0
         if curved.any():
-            rel = full("mean curvature (1/mm)").error / truth["mean_curvature_per_mm"][index]
+            true_curvature = truth["mean_curvature_per_mm"][index][curved]
+            rel = full("mean curvature (1/mm)").error[curved] / true_curvature
             checks["mean curvature max |error| (relative, |theta| >= 30 deg)"] = (
-                float(np.nanmax(np.abs(rel[curved]))),
+                float(np.nanmax(np.abs(rel))),
                 TARGETS["mean_curvature_max_rel_30deg"],
             )
         for q in quantities:
@@ -225,8 +226,16 @@ def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErro
     return quantities, marked
 
 
-def format_validation_table(quantities: list[QuantityErrors], checks: dict) -> str:
-    """Errors per quantity and angle band, paper and full side by side, then the checks."""
+def format_validation_table(
+    quantities: list[QuantityErrors], checks: dict, *, labels: tuple[str, ...] | None = None
+) -> str:
+    """Errors per quantity and angle band, paper and full side by side, then the checks.
+
+    ``labels`` keeps only those quantities and leaves the checks out.
+    """
+    if labels is not None:
+        quantities = [q for q in quantities if q.label in labels]
+        checks = {}
     bands = [f"{low:.0f}-{min(high, 300):.0f}" for low, high in ANGLE_BANDS]
     header = f"{'quantity':<24}{'mode':<7}" + "".join(f"{b + ' deg':>14}" for b in bands)
     header += f"{'all: RMS':>11}{'max':>9}{'|e|<=U':>8}{'U/|e|':>7}"
@@ -257,6 +266,8 @@ def format_validation_table(quantities: list[QuantityErrors], checks: dict) -> s
             + "".join(cells)
             + f"{total['rms']:>11.4g}{total['max_abs']:>9.3g}{coverage:>8}{ratio:>7}"
         )
+    if not checks:
+        return "\n".join(lines)
     lines += ["", "targets (full mode):"]
     for name, (value, target, passed) in checks.items():
         lines.append(
@@ -322,6 +333,7 @@ def run_validation(
     scale_px_per_mm: float | None = None,
     seed: int = 0,
     calibration_views: int = 20,
+    camera_path: Path | None = None,
     on_step: Callable[[str, int | None], None] | None = None,
     on_frame: Callable[[], None] | None = None,
     plot: bool = True,
@@ -339,6 +351,8 @@ def run_validation(
         Passed to :func:`metrology.synth.make_preset`.
     calibration_views : int
         Checkerboard views rendered and calibrated.
+    camera_path : Path, optional
+        Use this camera model (of the presets' camera) instead of calibrating.
     on_step, on_frame : callable, optional
         Progress callbacks.
     plot : bool
@@ -363,8 +377,11 @@ def run_validation(
     spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
     step(f"render {preset}", spec.n_frames)
     scene = write_scene(spec, out_dir / "scene", progress=lambda done, total: tick())
-    step("calibrate", None)
-    camera_path = calibrate_scene_camera(spec, out_dir / "calibration", n_views=calibration_views)
+    if camera_path is None:
+        step("calibrate", None)
+        camera_path = calibrate_scene_camera(
+            spec, out_dir / "calibration", n_views=calibration_views
+        )
     camera = load_camera_model(camera_path)
     source = open_frames(scene.folder, fps=spec.fps)
     settings = MeasureSettings(
@@ -386,7 +403,7 @@ def run_validation(
     heading = (
         f"validation on '{preset}': {spec.n_frames} frames, {spec.image_width_px}x"
         f"{spec.image_height_px} px, {spec.fx_px / spec.distance_mm:.2f} px/mm at the strip, "
-        f"camera calibrated from {calibration_views} rendered checkerboard views\n"
+        f"camera model {camera_path}\n"
     )
     table = heading + table
     (out_dir / "validation.txt").write_text(table + "\n")
