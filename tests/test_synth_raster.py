@@ -55,7 +55,9 @@ def exact_pixel_areas(polygon: np.ndarray, box: tuple[int, int, int, int]) -> np
     return areas
 
 
-def random_convex(rng: np.random.Generator, centre: tuple[float, float], size: float) -> np.ndarray:
+def random_convex(
+    rng: np.random.Generator, centre: tuple[float, float], size: float
+) -> np.ndarray:
     points = rng.normal(size=(rng.integers(3, 30), 2)) * size + centre
     hull = points[ConvexHull(points).vertices]
     return hull if rng.random() < 0.5 else hull[::-1]
@@ -126,7 +128,7 @@ def test_total_coverage_is_the_shoelace_area(supersampling: int) -> None:
         # Two copies overlap, which takes the sampled path: s^2 sub-rows per pixel row,
         # each exact in x, so the error is the midpoint rule's on the polygon's width
         # L(y): at most 1/s^2 px times its total variation, 2 max(L) for a convex
-        # polygon (measured: below 0.06 px^2 at s = 1, 0.004 at s = 4).
+        # polygon (measured: up to 3.2, 0.47 and 0.015 px^2 at s = 1, 2, 4; 14% of it).
         union = polygon_coverage([polygon, polygon], (0, 0, 60, 50), supersampling=supersampling)
         extent = np.ptp(polygon[:, 0])
         assert abs(union.sum(dtype=np.float64) - area) <= 2.0 * extent / supersampling**2
@@ -143,7 +145,8 @@ def test_union_of_overlapping_polygons_is_resolved_to_a_sub_row(supersampling: i
         union -= polygon_area(overlap) if len(overlap) >= 3 else 0.0
         coverage = polygon_coverage([a, b], (0, 0, 40, 40), supersampling=supersampling)
         # Midpoint rule on s^2 sub-rows: at most 1/s^2 px times the total variation of
-        # the union's width, which its boundary's horizontal travel bounds.
+        # the union's width, which its boundary's horizontal travel bounds (measured: up
+        # to 3.1, 0.37 and 0.025 px^2 at s = 1, 2, 4; 4% of it).
         travel = sum(np.abs(np.diff(p[:, 0], append=p[:1, 0])).sum() for p in (a, b))
         assert abs(coverage.sum(dtype=np.float64) - union) <= travel / supersampling**2
 
@@ -174,8 +177,8 @@ def test_rotated_bar_centroids_lie_on_its_centre_line(tilt_deg: float, supersamp
     cut = lines[clear].astype(np.float64)
     np.testing.assert_allclose(cut.sum(axis=1), 4.0, rtol=0, atol=1e-5)
     centroid = cut @ np.arange(64) / cut.sum(axis=1)
-    # Measured: below 3e-6 px (float32 coverage), at every tilt and supersampling.
-    np.testing.assert_allclose(centroid, centre[along] + t[clear] * slope, rtol=0, atol=1e-5)
+    # Measured: 2e-8 px at most (float32 coverage), at every tilt and supersampling.
+    np.testing.assert_allclose(centroid, centre[along] + t[clear] * slope, rtol=0, atol=1e-6)
 
 
 def test_a_self_crossing_polygon_is_filled_by_the_nonzero_rule() -> None:

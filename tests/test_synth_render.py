@@ -102,6 +102,22 @@ def test_clamp_is_on_the_top_edge_and_the_strip_reaches_it() -> None:
     assert row0[round(truth.clamp_u_px) + 6] > 180
 
 
+def test_straight_strip_is_centred_on_its_truth() -> None:
+    # The sweep preset's reference frame hangs straight down from the clamp at u = 725.0,
+    # 3.75 px wide: its edges at 723.125 and 726.875 half-cover no pixel symmetrically
+    # unless coverage is exact (4 x 4 point sampling put every row 0.133 px off).
+    spec = make_preset("sweep", dist_coeffs=(), streak_count=0, strip_shading=0.0,
+                       blur_sigma_px=0.0, **QUIET)  # fmt: skip
+    image, truth = render_frame(spec, 0)
+    assert (truth.clamp_u_px, truth.tip_u_px) == (725.0, 725.0)
+    rows = grey(image)[: int(truth.tip_v_px) - 1, 715:736]
+    darkness = rows.max() - rows
+    centroid = darkness @ np.arange(715, 736) / darkness.sum(axis=1)
+    np.testing.assert_allclose(centroid, 725.0, rtol=0, atol=1e-9)
+    edge = image[: int(truth.tip_v_px) - 1, [723, 727]]
+    assert np.all(edge == edge[:1, :1])
+
+
 def test_circle_darkness_matches_the_projected_disc() -> None:
     spec = make_preset("paper", n_frames=1, scale_px_per_mm=5.0, **QUIET)
     background = render_background(spec)
@@ -115,7 +131,7 @@ def test_circle_darkness_matches_the_projected_disc() -> None:
     paper = float(np.median(g[-4:, :40]))
     ink = float(np.median(g[centre[1] - 5 : centre[1] + 5, centre[0] - 5 : centre[0] + 5]))
     darkness = float(np.sum((paper - window) / (paper - ink)))
-    # 2e-4 relative (~16 px^2 of 77,000): 4x4 point sampling and 8-bit rounding err by
+    # 2e-4 relative (~16 px^2 of 77,000): coverage is exact, and 8-bit rounding errs by
     # well under 1 px^2 per 100 boundary pixels; blur moves darkness but keeps its sum.
     assert darkness == pytest.approx(polygon_area(rim), rel=2e-4)
     assert background.circle_area_px == polygon_area(rim)
