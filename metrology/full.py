@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
 import numpy as np
 
+from metrology.calibration_terms import CalibrationDraws, draw_calibrations
 from metrology.centerline import CenterlineError, CenterlinePx, extract_centerline
 from metrology.errors import MetrologyError
 from metrology.scale import CircleDetection, Scale, find_reference_circle, scale_from_circle
@@ -143,7 +144,13 @@ class FullReference:
     tip0_tangent : (2,) ndarray
         Unit tangent at T(0): the end-model offset acts along it.
     u_calibration_px : float
-        Calibration term of a point's relative position (0 without a model).
+        Calibration term of a point's relative position when the model has no
+        intrinsics covariance to sample (0 without a model).
+    calibration_draws : CalibrationDraws or None
+        Lenses drawn from the model's intrinsics covariance
+        (:mod:`metrology.calibration_terms`).
+    tip0_draws_mm : (K, 2) ndarray or None
+        T(0)'s tip point under each drawn lens.
     """
 
     threshold: float
@@ -158,6 +165,8 @@ class FullReference:
     tip0_cov_mm2: np.ndarray
     u_calibration_px: float
     tip0_tangent: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0]))
+    calibration_draws: CalibrationDraws | None = field(default=None, repr=False)
+    tip0_draws_mm: np.ndarray | None = field(default=None, repr=False)
     undistort: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
     def record(self) -> dict[str, Any]:
@@ -214,6 +223,7 @@ class FullResult:
     centerline: CenterlinePx | None = None
     n_fragments: int = 0
     body_mm: np.ndarray | None = field(default=None, repr=False)
+    tip_draws_mm: np.ndarray | None = field(default=None, repr=False)
     tip_raw_mm: np.ndarray | None = field(default=None, repr=False)
     u_tip_along_mm: float = 0.0
 
@@ -227,25 +237,43 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
+def _circle_disc(shape: tuple[int, ...], circle: CircleDetection, margin_px: float) -> np.ndarray:
+    """Boolean mask of the circle's ellipse grown by ``margin_px``."""
+    disc = np.zeros(shape[:2], np.uint8)
+    a, b = circle.semi_axes_px
+    cv2.ellipse(
+        disc,
+        (round(circle.centre_px[0] * 16), round(circle.centre_px[1] * 16)),
+        (round((a + margin_px) * 16), round((b + margin_px) * 16)),
+        circle.angle_deg,
+        0,
+        360,
+        1,
+        thickness=-1,
+        shift=4,
+    )
+    return disc.astype(bool)
+
+
+#: Margin around the circle's fitted rim taken out of the dark mask, px.
+CIRCLE_MARGIN_PX = 4.0
+
+
 def _dark_mask(grey: np.ndarray, threshold: float, circle: CircleDetection | None) -> np.ndarray:
     """Dark pixels (after a light blur against noise), the circle's disc removed."""
     dark = cv2.GaussianBlur(grey, (0, 0), 0.8) < threshold
     if circle is not None:
-        disc = np.zeros(grey.shape, np.uint8)
-        a, b = circle.semi_axes_px
-        cv2.ellipse(
-            disc,
-            (round(circle.centre_px[0] * 16), round(circle.centre_px[1] * 16)),
-            (round((a + 4.0) * 16), round((b + 4.0) * 16)),
-            circle.angle_deg,
-            0,
-            360,
-            1,
-            thickness=-1,
-            shift=4,
-        )
-        dark &= disc == 0
+        dark &= ~_circle_disc(grey.shape, circle, CIRCLE_MARGIN_PX)
     return dark
+
+
+def _touches_circle(mask: np.ndarray, circle: CircleDetection | None) -> bool:
+    """Whether the strip reaches the band just outside the removed disc."""
+    if circle is None:
+        return False
+    ring = _circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX + 2.0)
+    ring &= ~_circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX)
+    return bool((mask & ring).any())
 
 
 def _to_mm(
@@ -392,6 +420,20 @@ def full_reference(
         u_calibration_px=_calibration_term(camera),
         undistort=undistort,
     )
+    draws = None
+    if camera is not None and circle is not None:
+        draws = draw_calibrations(
+            camera,
+            circle_centre_px=circle.centre_px,
+            circle_semi_axes_px=circle.semi_axes_px,
+            circle_angle_deg=circle.angle_deg,
+            clamp_px=clamp,
+            offset_px=parameters.crop_origin_px,
+        )
+    if draws is not None:
+        partial_reference = replace(
+            partial_reference, u_calibration_px=0.0, calibration_draws=draws
+        )
     result = measure_full_frame(image, partial_reference, parameters=parameters)
     if result.shape is None:
         raise MetrologyError(f"{frame_name}: {result.message}")
@@ -409,6 +451,12 @@ def full_reference(
         tip0_tangent=result.tip_tangent,
         u_calibration_px=partial_reference.u_calibration_px,
         undistort=undistort,
+        calibration_draws=draws,
+        tip0_draws_mm=(
+            None
+            if draws is None
+            else draws.to_mm(result.centerline.tip_px, scale.scale_px_per_mm)[:, 0, :]
+        ),
     )
 
 
@@ -446,6 +494,12 @@ def measure_full_frame(
         strip = segment_strip(dark, clamp_px=coarse)
     except MetrologyError as error:
         return _missing("no_strip", str(error))
+    if _touches_circle(strip.mask, reference.circle):
+        return _missing(
+            "strip_touches_circle",
+            "the strip touches the reference circle: where they meet, the strip cannot be "
+            "told from the circle (move the circle or the strip apart)",
+        )
     if strip.has_hole:
         return _missing(
             "skeleton_loop",
@@ -490,6 +544,9 @@ def measure_full_frame(
         + u_end_model_mm**2 * np.outer(tangent, tangent)
         + (reference.u_clamp_px / s) ** 2 * np.eye(2)
     )
+    calibration = _calibration_spread(reference, centerline, s)
+    if calibration is not None:
+        tip_cov_total = tip_cov_total + calibration["tip_cov"]
     rel_s = scale.u_scale_px_per_mm / s
 
     def with_scale(value: float, u_local: float) -> float:
@@ -503,6 +560,8 @@ def measure_full_frame(
     displacement = tip - reference.tip0_mm
     end_offset = u_end_model_mm * (tangent - reference.tip0_tangent)
     displacement_cov = tip_cov + reference.tip0_cov_mm2 + np.outer(end_offset, end_offset)
+    if calibration is not None and "displacement_cov" in calibration:
+        displacement_cov = displacement_cov + calibration["displacement_cov"]
     length = float(np.hypot(*displacement))
     if length > 0:
         direction = displacement / length
@@ -540,10 +599,17 @@ def measure_full_frame(
         u_end_model_mm * reference.tip0_tangent,
         u_end_model_mm * tangent,
     )
+    if calibration is not None and "u_chord_deg" in calibration:
+        u_gamma = math.hypot(u_gamma, calibration["u_chord_deg"])
     values["chord_angle_deg"], values["chord_angle_deg_u"] = gamma, u_gamma
 
     arc = shape.length_mm
-    u_arc_local = math.sqrt(u_along_mm**2 + u_end_model_mm**2 + (reference.u_clamp_px / s) ** 2)
+    u_arc_local = math.sqrt(
+        u_along_mm**2
+        + u_end_model_mm**2
+        + (reference.u_clamp_px / s) ** 2
+        + (0.0 if calibration is None else calibration["u_length"] ** 2)
+    )
     values["arc_length_mm"], values["arc_length_mm_u"] = arc, with_scale(arc, u_arc_local)
     u_arc = values["arc_length_mm_u"]
 
@@ -577,11 +643,41 @@ def measure_full_frame(
         tip_tangent=tangent,
         body_mm=body,
         tip_raw_mm=tip_raw_mm,
+        tip_draws_mm=None if calibration is None else calibration["tips"],
         u_tip_along_mm=u_along_mm,
         shape=shape,
         centerline=centerline,
         n_fragments=strip.n_fragments,
     )
+
+
+def _gamma_deg(tip0: np.ndarray, tip: np.ndarray) -> float:
+    cross = tip0[0] * tip[1] - tip0[1] * tip[0]
+    return math.degrees(math.atan2(abs(cross), float(tip0 @ tip)))
+
+
+def _calibration_spread(
+    reference: FullReference, centerline: CenterlinePx, scale_px_per_mm: float
+) -> dict[str, Any] | None:
+    """Spread of the frame's tip, displacement, length and chord angle over the lenses
+    drawn from the calibration (see :mod:`metrology.calibration_terms`)."""
+    draws = reference.calibration_draws
+    if draws is None:
+        return None
+    points = draws.to_mm(centerline.polyline_px(), scale_px_per_mm)  # (K, N, 2)
+    tips = points[:, -1, :]
+    steps = np.diff(points, axis=1)
+    lengths = np.hypot(steps[..., 0], steps[..., 1]).sum(axis=1)
+    spread: dict[str, Any] = {
+        "tip_cov": np.cov(tips.T),
+        "u_length": float(np.std(lengths, ddof=1)),
+        "tips": tips,
+    }
+    if reference.tip0_draws_mm is not None:
+        spread["displacement_cov"] = np.cov((tips - reference.tip0_draws_mm).T)
+        gammas = [_gamma_deg(t0, t) for t0, t in zip(reference.tip0_draws_mm, tips, strict=True)]
+        spread["u_chord_deg"] = float(np.std(gammas, ddof=1))
+    return spread
 
 
 def _chord_angle(
@@ -635,12 +731,23 @@ class TipPath:
     length_mm: float = 0.0
     _settled_variance: float = 0.0
     _last_direction: np.ndarray | None = None
+    _last_draws: np.ndarray | None = None
+    _draw_lengths: np.ndarray | None = None
 
-    def advance(self, tip: np.ndarray, covariance: np.ndarray) -> tuple[float, float]:
-        """Add the next frame's tip; return the path length so far and its u (mm)."""
+    def advance(
+        self, tip: np.ndarray, covariance: np.ndarray, tip_draws: np.ndarray | None = None
+    ) -> tuple[float, float]:
+        """Add the next frame's tip; return the path length so far and its u (mm).
+
+        ``tip_draws`` (K, 2) are the tip under the calibration's drawn lenses: the
+        path is followed under each, and their spread is the calibration's share.
+        """
         tip = np.asarray(tip, float)
         if not self.tips:
             self.tips, self.covariances = [tip], [covariance]
+            self._last_draws = tip_draws
+            if tip_draws is not None:
+                self._draw_lengths = np.zeros(tip_draws.shape[0])
             return 0.0, 0.0
         previous, previous_cov = self.tips[-1], self.covariances[-1]
         step = tip - previous
@@ -654,6 +761,11 @@ class TipPath:
         self._last_direction = direction
         self.tips, self.covariances = [tip], [covariance]
         variance = self._settled_variance + float(direction @ covariance @ direction)
+        if tip_draws is not None and self._last_draws is not None:
+            steps = tip_draws - self._last_draws
+            self._draw_lengths = self._draw_lengths + np.hypot(steps[:, 0], steps[:, 1])
+            variance += float(np.var(self._draw_lengths, ddof=1))
+        self._last_draws = tip_draws
         return self.length_mm, math.sqrt(max(variance, 0.0))
 
 

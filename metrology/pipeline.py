@@ -290,7 +290,9 @@ def measure_frames(
             )
             values = dict(full_result.values)
             if full_result.tip_mm is not None:
-                length, u_length = path.advance(full_result.tip_mm, full_result.tip_cov_mm2)
+                length, u_length = path.advance(
+                    full_result.tip_mm, full_result.tip_cov_mm2, full_result.tip_draws_mm
+                )
                 rel = reference_scale.u_scale_px_per_mm / reference_scale.scale_px_per_mm
                 values["tip_path_mm"] = length
                 values["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))

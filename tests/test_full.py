@@ -1,0 +1,181 @@
+"""full mode against the renderer's exact truth: accuracy targets, uncertainty, Monte Carlo."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calibration.model import CameraModel
+from metrology.full import (
+    MONTE_CARLO_QUANTITIES,
+    FullParameters,
+    full_reference,
+    measure_full_frame,
+    monte_carlo_uncertainties,
+)
+from metrology.synth import make_preset, render_background, render_frame
+from metrology.validate import run_validation
+
+
+@pytest.fixture(scope="module")
+def sweep_validation(tmp_path_factory):
+    """A 13-frame sweep, 0 to 300 degrees, camera calibrated from rendered views."""
+    out = tmp_path_factory.mktemp("validation") / "sweep"
+    return run_validation(out, preset="sweep", n_frames=13, calibration_views=16, plot=False)
+
+
+def _quantity(report, label, mode="full"):
+    return next(q for q in report.quantities if q.label == label and q.mode == mode)
+
+
+@pytest.mark.parametrize(
+    "target",
+    [
+        "tip position RMS (mm)",
+        "theta_tip max |error| (deg)",
+        "arc length max |error| (relative)",
+        "mean curvature max |error| (relative, |theta| >= 30 deg)",
+    ],
+)
+def test_accuracy_targets_hold_from_0_to_300_degrees(sweep_validation, target):
+    # The targets of the large-angle shape measurement (tip 0.02 mm RMS, theta
+    # 0.5 deg, arc length 0.3%, mean curvature 2% beyond 30 deg), against the
+    # renderer's exact truth, measured with a calibrated (not the true) camera.
+    value, limit, passed = sweep_validation.checks[target]
+    assert passed, f"{target}: {value:.4g} against {limit:g}"
+
+
+def test_every_frame_is_measured_at_every_angle(sweep_validation):
+    theta = _quantity(sweep_validation, "theta_tip (deg)")
+    assert np.all(np.isfinite(theta.error))
+    assert theta.theta_deg.max() == pytest.approx(300.0)
+
+
+def test_the_papers_method_breaks_where_full_mode_does_not(sweep_validation):
+    paper = _quantity(sweep_validation, "chord angle (deg)", "paper")
+    full = _quantity(sweep_validation, "chord angle (deg)", "full")
+    beyond = np.abs(paper.theta_deg) >= 120
+    # Past 90 degrees the lowest contour point is no longer the tip: the paper's
+    # chord angle is off by degrees, full mode's by hundredths.
+    assert np.nanmin(np.abs(paper.error[beyond])) > 5.0
+    assert np.nanmax(np.abs(full.error)) < 0.05
+
+
+@pytest.mark.parametrize(
+    "label", ["tip x (mm)", "tip y (mm)", "chord angle (deg)", "deflection (mm)"]
+)
+def test_reported_uncertainty_is_honest(sweep_validation, label):
+    summary = _quantity(sweep_validation, label).summary()
+    # |error| <= U (k = 2) in at least 90% of frames, and U not inflated: the
+    # median U at most three times the median |error| (a Gaussian error with an
+    # exact u gives 2 / 0.674 = 2.97).
+    assert summary["coverage"] >= 0.9
+    assert summary["u_ratio"] <= 3.0
+
+
+@pytest.mark.parametrize(
+    "label",
+    [
+        "displacement (mm)",
+        "axial (mm)",
+        "theta_tip (deg)",
+        "arc length (mm)",
+        "mean curvature (1/mm)",
+        "tip path (mm)",
+    ],
+)
+def test_uncertainty_of_the_other_quantities_stays_near_honest(sweep_validation, label):
+    summary = _quantity(sweep_validation, label).summary()
+    # Not yet at the 90% / 3x target on this 13-frame sweep (measured: coverage
+    # 77-100%, median U / median |error| 2.3-6.6, the axial component's U being
+    # the most generous): a guard against the budget getting worse, not the target.
+    assert summary["coverage"] >= 0.75
+    assert summary["u_ratio"] <= 7.0
+
+
+@pytest.fixture(scope="module")
+def pinhole_scene():
+    spec = make_preset("sweep", n_frames=7, dist_coeffs=())
+    background = render_background(spec)
+    frames = [render_frame(spec, i, background=background) for i in range(spec.n_frames)]
+    parameters = FullParameters(
+        circle_offset_mm=spec.background_offset_mm,
+        camera_distance_mm=spec.distance_mm,
+        blur_sigma_px=spec.blur_sigma_px,
+    )
+    reference = full_reference(frames[0][0], parameters=parameters)
+    return spec, frames, parameters, reference
+
+
+def test_parallax_corrected_scale_is_the_strips(pinhole_scene):
+    spec, _, _, reference = pinhole_scene
+    true_scale = spec.fx_px / spec.distance_mm
+    # The circle 4 mm behind the strip would read 2% small; corrected, the scale
+    # matches the strip's plane within its (tiny) uncertainty plus 1e-4 relative
+    # for the rim's edge model.
+    assert reference.scale.parallax_corrected
+    assert abs(reference.scale.scale_px_per_mm - true_scale) < (
+        3 * reference.scale.u_scale_px_per_mm + 1e-4 * true_scale
+    )
+
+
+def test_straight_reference_strip(pinhole_scene):
+    _, frames, parameters, reference = pinhole_scene
+    result = measure_full_frame(frames[0][0], reference, parameters=parameters)
+    truth = frames[0][1]
+    assert result.status == "ok"
+    # Frame 0 hangs straight: theta and the displacement vanish to within their U.
+    assert abs(result.values["theta_tip_deg"]) <= 2 * result.values["theta_tip_deg_u"] + 0.05
+    assert result.values["displacement_mm"] == pytest.approx(0.0, abs=1e-12)
+    assert result.values["arc_length_mm"] == pytest.approx(truth.arc_length_mm, rel=1e-3)
+
+
+def test_monte_carlo_agrees_with_first_order(pinhole_scene):
+    _, frames, parameters, reference = pinhole_scene
+    rng = np.random.default_rng(7)
+    for image, _ in frames[2::2]:
+        result = measure_full_frame(image, reference, parameters=parameters)
+        sampled = monte_carlo_uncertainties(
+            result, reference, parameters=parameters, n_samples=150, rng=rng
+        )
+        for name in ("tip_x_mm", "tip_y_mm", "theta_tip_deg", "arc_length_mm", "chord_angle_deg"):
+            first_order = result.values[f"{name}_u"]
+            monte_carlo = sampled[f"{name}_u_mc"]
+            # 150 draws estimate a standard deviation to about 6% (1 / sqrt(2 N));
+            # the first-order model linearises the fit: agree within 25%.
+            assert monte_carlo == pytest.approx(first_order, rel=0.25), name
+    assert set(sampled) == {f"{name}_u_mc" for name in MONTE_CARLO_QUANTITIES}
+
+
+def test_camera_model_corrects_the_distortion():
+    spec = make_preset("sweep", n_frames=4)
+    background = render_background(spec)
+    matrix = np.array([[spec.fx_px, 0, spec.cx_px], [0, spec.fy_px, spec.cy_px], [0, 0, 1.0]])
+    camera = CameraModel(
+        image_width=spec.image_width_px,
+        image_height=spec.image_height_px,
+        camera_matrix=matrix,
+        distortion_coefficients=np.array(spec.dist_coeffs, float),
+        lens_model="opencv5",
+        backend="synthetic",
+    )
+    parameters = FullParameters(
+        circle_offset_mm=spec.background_offset_mm,
+        camera_distance_mm=spec.distance_mm,
+        blur_sigma_px=spec.blur_sigma_px,
+    )
+    frames = [render_frame(spec, i, background=background) for i in range(spec.n_frames)]
+    errors = {}
+    for label, model in (("raw", None), ("corrected", camera)):
+        reference = full_reference(frames[0][0], parameters=parameters, camera=model)
+        result = measure_full_frame(frames[-1][0], reference, parameters=parameters)
+        truth = frames[-1][1]
+        errors[label] = math.hypot(
+            result.values["tip_x_mm"] - truth.tip_x_mm, result.values["tip_y_mm"] - truth.tip_y_mm
+        )
+    # The presets' mild barrel distortion moves the tip by a few hundredths of a
+    # mm; the true model removes that to the method's own ~0.01 mm.
+    assert errors["corrected"] < 0.015
+    assert errors["corrected"] < errors["raw"]
