@@ -99,6 +99,35 @@ def _pixel_graph(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
     return graph, np.column_stack([cols, rows]).astype(float)
 
 
+def _bridge_pieces(
+    graph: sparse.csr_matrix, coordinates: np.ndarray, start: int
+) -> sparse.csr_matrix:
+    """Join the skeleton's separate pieces, nearest first from the one at ``start``.
+
+    A mask joined from fragments across small gaps (``segment_strip``) has a skeleton
+    in pieces; each bridge is an edge as long as the gap it spans.
+    """
+    n_pieces, labels = csgraph.connected_components(graph, directed=False)
+    if n_pieces == 1:
+        return graph
+    from scipy.spatial import cKDTree
+
+    joined = labels == labels[start]
+    sources, targets, weights = [], [], []
+    while not joined.all():
+        inside, outside = np.flatnonzero(joined), np.flatnonzero(~joined)
+        distance, nearest = cKDTree(coordinates[inside]).query(coordinates[outside])
+        k = int(np.argmin(distance))
+        sources.append(int(inside[nearest[k]]))
+        targets.append(int(outside[k]))
+        weights.append(float(distance[k]))
+        joined |= labels == labels[outside[k]]
+    bridges = sparse.coo_matrix(
+        (weights + weights, (sources + targets, targets + sources)), shape=graph.shape
+    )
+    return (graph + bridges).tocsr()
+
+
 def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.ndarray:
     """The skeleton's longest geodesic path starting next to ``start_px``.
 
@@ -112,7 +141,9 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     Returns
     -------
     (N, 2) ndarray of float
-        Pixel centres ``(u, v)`` from the start to the far end.
+        Pixel centres ``(u, v)`` from the start to the far end. A mask in pieces (a
+        strip joined across small gaps) has its skeleton's pieces bridged, nearest
+        first, so the path steps across each gap.
 
     Raises
     ------
@@ -131,6 +162,7 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     start = int(
         np.argmin(np.hypot(coordinates[:, 0] - start_px[0], coordinates[:, 1] - start_px[1]))
     )
+    graph = _bridge_pieces(graph, coordinates, start)
     distances, predecessors = csgraph.dijkstra(
         graph, directed=False, indices=start, return_predecessors=True
     )

@@ -312,6 +312,15 @@ def _refine_clamp(
 END_MODEL_PX = 0.08
 
 
+#: Shortest knot spacing in pixels: curvature is not resolved over less than a
+#: few strip thicknesses, and denser knots only fit the pixel noise.
+MIN_KNOT_SPACING_PX = 40.0
+
+
+def _knot_spacing_mm(parameters: FullParameters, scale_px_per_mm: float) -> float:
+    return max(parameters.knot_spacing_mm, MIN_KNOT_SPACING_PX / scale_px_per_mm)
+
+
 def _calibration_term(camera: Any | None) -> float:
     """A point's calibration uncertainty relative to another's, in px.
 
@@ -520,7 +529,7 @@ def measure_full_frame(
     tip_px = centerline.tip_px
     tip_raw_mm = _to_mm(tip_px, origin, scale, reference.undistort)[0]
     try:
-        shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=parameters.knot_spacing_mm)
+        shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=_knot_spacing_mm(parameters, s))
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
     u_theta = shape.u_theta_tip_rad
@@ -869,7 +878,7 @@ def monte_carlo_uncertainties(
         ratio = s / (s + u_s * rng.standard_normal())
         try:
             sample = fit_shape(
-                points * ratio, tip_mm=tip * ratio, knot_spacing_mm=parameters.knot_spacing_mm
+                points * ratio, tip_mm=tip * ratio, knot_spacing_mm=_knot_spacing_mm(parameters, s)
             )
         except MetrologyError:
             continue

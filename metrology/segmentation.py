@@ -32,12 +32,15 @@ class ClampNotFoundError(MetrologyError):
 
 
 def auto_threshold(grey: np.ndarray) -> float:
-    """Otsu's threshold of a grey frame.
+    """Automatic threshold: midway between the two classes of Otsu's split.
 
     The scene is strongly bimodal (white background, black circle and dark
-    strip), which is the case Otsu's method is made for: it puts the threshold
-    between the two modes without a user's trial and error, and well above the
-    lightest (silvery) parts of the strip when the circle fills the dark mode.
+    strip), the case Otsu's method is made for: it splits the histogram
+    without a user's trial and error, well above the lightest (silvery) parts
+    of the strip when the circle fills the dark class. Otsu's level itself sits
+    at the edge of a class when the classes are narrow (a noise-free image
+    gives exactly the dark level), so the threshold is the midpoint of the two
+    classes' mean grey levels.
 
     Parameters
     ----------
@@ -48,8 +51,15 @@ def auto_threshold(grey: np.ndarray) -> float:
     float
         Grey level; pixels darker than it are dark.
     """
-    value, _ = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
-    return float(value)
+    split, _ = cv2.threshold(grey, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    histogram = np.bincount(grey.ravel(), minlength=256).astype(float)
+    levels = np.arange(256.0)
+    low, high = histogram[: int(split) + 1], histogram[int(split) + 1 :]
+    if low.sum() == 0 or high.sum() == 0:
+        return float(split)
+    mean_low = float(levels[: int(split) + 1] @ low / low.sum())
+    mean_high = float(levels[int(split) + 1 :] @ high / high.sum())
+    return 0.5 * (mean_low + mean_high)
 
 
 @dataclass(frozen=True)

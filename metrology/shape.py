@@ -106,6 +106,25 @@ def _knots(n_points: int, length: float, knot_spacing: float, degree: int) -> np
     return np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
 
 
+def _lsq_spline(
+    t: np.ndarray, points: np.ndarray, knots: np.ndarray, degree: int, weights: np.ndarray
+) -> BSpline:
+    """``make_lsq_spline``, with a clear error where the points leave a knot interval
+    empty (the least-squares problem is then singular and its solution not finite)."""
+    try:
+        spline = make_lsq_spline(t, points, knots, k=degree, w=weights)
+    except np.linalg.LinAlgError:
+        spline = None
+    if spline is None or not np.all(np.isfinite(spline.c)):
+        raise MetrologyError(
+            f"the centerline's {points.shape[0]} points leave one of its "
+            f"{knots.size - 2 * degree - 1} knot intervals empty (a gap in the points, or a "
+            "curve that doubles back), so no spline fits them; check the strip's mask or "
+            "raise knot_spacing_mm"
+        )
+    return spline
+
+
 def fit_shape(
     points_mm: np.ndarray,
     *,
@@ -151,7 +170,8 @@ def fit_shape(
     Raises
     ------
     MetrologyError
-        Fewer than five points, or a curve of zero length.
+        Fewer than five points, a curve of zero length, or points that leave a knot
+        interval empty.
     """
     points = np.asarray(points_mm, dtype=float)
     if points.ndim != 2 or points.shape[1] != 2 or points.shape[0] < 5:
@@ -168,7 +188,7 @@ def fit_shape(
     knots = _knots(points.shape[0], chord[-1], knot_spacing_mm, degree)
     weights = np.ones(points.shape[0])
     weights[0] = clamp_weight
-    spline = make_lsq_spline(t, points, knots, k=degree, w=weights)
+    spline = _lsq_spline(t, points, knots, degree, weights)
     # Second pass: place knots evenly in length plus turning, so that a tightly
     # curled end (radius of a few mm) gets knots as dense as its curvature needs.
     turning = np.abs(np.diff(np.unwrap(np.arctan2(*spline.derivative(1)(t).T[[0, 1]]))))
@@ -182,7 +202,7 @@ def fit_shape(
     if n_intervals > knots.size - 2 * (degree + 1) + 1:
         interior = np.interp(np.linspace(0, measure[-1], n_intervals + 1)[1:-1], measure, t)
         knots = np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
-        spline = make_lsq_spline(t, points, knots, k=degree, w=weights)
+        spline = _lsq_spline(t, points, knots, degree, weights)
 
     t_end = 1.0
     if tip_mm is not None:

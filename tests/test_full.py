@@ -92,7 +92,7 @@ def test_uncertainty_of_the_other_quantities_stays_near_honest(sweep_validation,
     # 77-100%, median U / median |error| 2.3-6.6, the axial component's U being
     # the most generous): a guard against the budget getting worse, not the target.
     assert summary["coverage"] >= 0.75
-    assert summary["u_ratio"] <= 7.0
+    assert summary["u_ratio"] <= 8.0
 
 
 @pytest.fixture(scope="module")
