@@ -252,9 +252,9 @@ def test_coverage_warning_when_image_corners_are_missed(case):
         assert "warning: no corners in the" not in text
 
 
+# One board is enough for the (slow) splined solve.
+@pytest.mark.parametrize("case", [("checkerboard", 20)], indirect=True, ids=["checkerboard"])
 def test_splined_model_fits_and_round_trips(case, tmp_path):
-    if case.board.kind != "checkerboard":
-        pytest.skip("one splined solve is enough (mrcal splines are slow)")
     result = calibrate(
         case.detections, backend="mrcal", lens_model="splined", splined_knots=(10, 8)
     )
