@@ -183,23 +183,31 @@ def segment_strip(
             f"no dark strip at the clamp point ({clamp_px[0]:.1f}, {clamp_px[1]:.1f}) px"
         )
     chosen = {first}
+    passed: set[int] = set()  # dust or blobs beside the end: looked at, not joined
     mask = labels == first
-    # Join fragments that continue the strip beyond small gaps, nearest first.
+    # Join fragments that continue the strip beyond small gaps, nearest first; a speck
+    # in the gap does not stop the search for the fragment beyond it.
     while True:
         rows, cols = np.nonzero(mask)
         points = np.column_stack([cols, rows]).astype(float)
         end = _far_end(points, clamp_px)
         candidate = _component_at(
-            np.where(np.isin(labels, list(chosen)), 0, labels), tuple(end), max_gap_px + 1.0
+            np.where(np.isin(labels, list(chosen | passed)), 0, labels),
+            tuple(end),
+            max_gap_px + 1.0,
         )
-        if candidate == 0 or stats[candidate, cv2.CC_STAT_AREA] < min_fragment_px:
+        if candidate == 0:
             break
+        if stats[candidate, cv2.CC_STAT_AREA] < min_fragment_px:
+            passed.add(candidate)
+            continue
         fragment = labels == candidate
         rows_f, cols_f = np.nonzero(fragment)
         reach_fragment = np.hypot(cols_f - clamp_px[0], rows_f - clamp_px[1]).max()
         reach_strip = np.hypot(end[0] - clamp_px[0], end[1] - clamp_px[1])
         if reach_fragment <= reach_strip:
-            break  # it does not lead away from the clamp: not a continuation
+            passed.add(candidate)  # it does not lead away from the clamp
+            continue
         chosen.add(candidate)
         mask |= fragment
     height, width = mask.shape
