@@ -343,6 +343,14 @@ def extract_centerline(
         u = smooth[:, 0, None] + offsets[None, :] * normals[:, 0, None]
         v = smooth[:, 1, None] + offsets[None, :] * normals[:, 1, None]
         shift, good = _profile_centres(_sample(grey, u, v), offsets, thickness, blur_sigma_px)
+        # A profile that leaves the image reads repeated border pixels, not the strip
+        # (a strip entering the top edge at a slant): such points are dropped, and the
+        # clamp end is joined to C over the gap.
+        height, width = grey.shape[:2]
+        inside = (u.min(axis=1) >= 0) & (v.min(axis=1) >= 0)
+        inside &= (u.max(axis=1) <= width - 1) & (v.max(axis=1) <= height - 1)
+        if (good & inside).sum() >= 3:
+            good &= inside
         points = smooth + shift[:, None] * normals
         points = points[good] if good.sum() >= 3 else points
     smooth = _smooth(points, window)

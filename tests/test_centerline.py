@@ -199,7 +199,11 @@ def test_drawn_straight_strip(clamp_u: float, phi_deg: float, width_px: float) -
     # Along: ordered from C to T, spaced by about 1 px, from the top to near the end.
     along = body @ direction
     assert np.all(np.diff(along) > 0.5) and np.all(np.diff(along) < 1.5)
-    assert along[0] < 2.0
+    # The first points whose across-profiles would leave the image at the top edge
+    # are dropped: a slanted strip starts its body points half a window (half the
+    # thickness plus 3 blur sigma plus 1.5 px) times sin(phi) lower.
+    half_window = 0.5 * width_px + 3.0 * 1.0 + 1.5
+    assert along[0] < 2.0 + half_window * math.sin(math.radians(phi_deg)) + 0.5
     assert along[-1] > length - 3.0 * width_px - 2.0
     # The tip: the half-darkness end of a blurred square end is the true end; measured
     # 0.011 px along and 0.27 px across at the worst (the across position comes from a
@@ -367,3 +371,27 @@ def test_rendered_tip_uncertainty_covers_the_error(measured: tuple[SceneSpec, li
     # The RMS error over the frames within 1.5 u: 7 frames give the RMS to about 27%,
     # so an honest u passes and one too small by half fails.
     assert np.sqrt(np.mean(np.square(errors))) < 1.5 * np.mean(reported)
+
+
+@pytest.mark.parametrize("slant_deg", [10.0, 25.0])
+def test_slanted_entry_at_the_top_edge_is_not_biased(slant_deg: float) -> None:
+    # A straight strip entering the top edge at a slant: profiles near the edge
+    # would read repeated border rows; those points are dropped instead.
+    height, width = 160, 220
+    grey = np.full((height, width), 235.0)
+    slope = math.tan(math.radians(slant_deg))
+    v, u = np.mgrid[0:height, 0:width].astype(float)
+    # Distance from the line u = 100 + slope * v, for a 4 px wide dark bar.
+    distance = np.abs(u - (100.0 + slope * v)) * math.cos(math.radians(slant_deg))
+    coverage = np.clip(2.0 - distance + 0.5, 0.0, 1.0)
+    grey = grey - (235.0 - 50.0) * coverage
+    import cv2
+
+    grey = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), 0.8)
+    mask = (grey < 140) & (v < 140)
+    line = extract_centerline(grey, mask, clamp_px=(100.0, -0.5), blur_sigma_px=0.8)
+    body = line.points_px[1:]
+    expected_u = 100.0 + slope * body[:, 1]
+    # Every refined point on the bar's centre line, the first ones included: a
+    # bias from repeated border rows was up to 0.45 px.
+    assert np.max(np.abs(body[:, 0] - expected_u)) < 0.05
