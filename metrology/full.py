@@ -446,21 +446,13 @@ def full_reference(
     result = measure_full_frame(image, partial_reference, parameters=parameters)
     if result.shape is None:
         raise MetrologyError(f"{frame_name}: {result.message}")
-    return FullReference(
-        threshold=float(threshold),
-        scale=scale,
-        circle=circle,
-        clamp_px=clamp,
-        clamp_undistorted_px=clamp_undistorted,
-        u_clamp_px=u_clamp,
+    return replace(
+        partial_reference,
         phi0_rad=float(result.shape.phi_rad[0]),
         u_phi0_rad=float(result.shape.u_phi0_rad),
         tip0_mm=result.tip_mm,
         tip0_cov_mm2=result.tip_cov_mm2,
         tip0_tangent=result.tip_tangent,
-        u_calibration_px=partial_reference.u_calibration_px,
-        undistort=undistort,
-        calibration_draws=draws,
         tip0_draws_mm=(
             None
             if draws is None
