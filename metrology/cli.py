@@ -8,6 +8,7 @@ truth; compare series. Run ``ipmc COMMAND --help`` for each command.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -183,6 +184,17 @@ def _register_measure(subparsers) -> None:
         help="clamp point in pixels, when the strip does not enter through the top edge",
     )
     full.add_argument(
+        "--plane-board",
+        type=Path,
+        default=None,
+        metavar="IMAGE",
+        help="image of a calibration board laid in the sample plane: its homography gives "
+        "the scale (and corrects a camera not square to the plane); needs --board",
+    )
+    full.add_argument(
+        "--board", default=None, metavar="SPEC", help="the plane board's spec or YAML file"
+    )
+    full.add_argument(
         "--monte-carlo",
         type=int,
         default=0,
@@ -218,6 +230,25 @@ def _parse_point(text: str, option: str) -> tuple[float, float]:
     except ValueError:
         raise MetrologyError(f"{option} {text!r}: expected two numbers U,V in pixels") from None
     return u, v
+
+
+def _plane_mapping(image_path: Path, board: str, camera):
+    import cv2
+
+    from metrology.errors import MetrologyError
+    from metrology.plane import plane_from_board_image
+
+    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise MetrologyError(f"--plane-board {image_path}: not a readable image")
+    undistort = None
+    if camera is not None:
+        from functools import partial
+
+        from calibration.undistort import undistort_points
+
+        undistort = partial(undistort_points, camera)
+    return plane_from_board_image(image, board, undistort=undistort, source=str(image_path))
 
 
 def _run_measure(args: argparse.Namespace) -> int:
@@ -258,6 +289,12 @@ def _run_measure(args: argparse.Namespace) -> int:
         blur_sigma_px=args.blur_sigma_px,
         crop_origin_px=offset,
     )
+    if (args.plane_board is None) != (args.board is None):
+        return _error("--plane-board IMAGE and --board SPEC go together")
+    plane = None
+    if args.plane_board is not None:
+        plane = _plane_mapping(args.plane_board, args.board, camera)
+    full = dataclasses.replace(full, plane=plane)
     preprocess = None
     if camera is not None and args.mode != "full":
         from metrology.undistortion import FrameUndistorter

@@ -27,6 +27,7 @@ import numpy as np
 from metrology.calibration_terms import CalibrationDraws, draw_calibrations
 from metrology.centerline import CenterlineError, CenterlinePx, extract_centerline
 from metrology.errors import MetrologyError
+from metrology.plane import PlaneMapping
 from metrology.scale import CircleDetection, Scale, find_reference_circle, scale_from_circle
 from metrology.scale import scale_from_value as _scale_from_value
 from metrology.segmentation import auto_threshold, find_clamp, segment_strip
@@ -90,6 +91,10 @@ class FullParameters:
     crop_origin_px : (int, int)
         Where the frames' crop starts in the camera's full image: measured
         points are shifted back by it before lens correction.
+    plane : PlaneMapping or None
+        A board laid in the sample plane (:func:`metrology.plane.plane_from_board_image`):
+        its homography gives the scale and the plane's coordinates instead of the
+        circle.
     """
 
     threshold: float | None = None
@@ -106,6 +111,7 @@ class FullParameters:
     knot_spacing_mm: float = 5.0
     curvature_samples: int = 51
     crop_origin_px: tuple[int, int] = (0, 0)
+    plane: PlaneMapping | None = None
 
     def __post_init__(self) -> None:
         if (self.circle_offset_mm is None) != (self.camera_distance_mm is None):
@@ -151,6 +157,9 @@ class FullReference:
         (:mod:`metrology.calibration_terms`).
     tip0_draws_mm : (K, 2) ndarray or None
         T(0)'s tip point under each drawn lens.
+    plane_converter : callable or None
+        Undistorted pixels to sample-plane mm through a plane board's homography
+        (:mod:`metrology.plane`); None converts with the scale.
     """
 
     threshold: float
@@ -167,6 +176,17 @@ class FullReference:
     tip0_tangent: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0]))
     calibration_draws: CalibrationDraws | None = field(default=None, repr=False)
     tip0_draws_mm: np.ndarray | None = field(default=None, repr=False)
+    plane_converter: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+    def points_to_mm(self, points_px: np.ndarray) -> np.ndarray:
+        """Sample-plane mm of frame pixels (lens-corrected, relative to C)."""
+        points = np.asarray(points_px, dtype=float).reshape(-1, 2)
+        if self.undistort is not None:
+            points = np.asarray(self.undistort(points), dtype=float)
+        if self.plane_converter is not None:
+            return self.plane_converter(points)
+        return (points - self.clamp_undistorted_px) / self.scale.scale_px_per_mm
+
     undistort: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
 
     def record(self) -> dict[str, Any]:
@@ -276,18 +296,6 @@ def _touches_circle(mask: np.ndarray, circle: CircleDetection | None) -> bool:
     return bool((mask & ring).any())
 
 
-def _to_mm(
-    points_px: np.ndarray,
-    reference_origin_px: np.ndarray,
-    scale: Scale,
-    undistort: Callable[[np.ndarray], np.ndarray] | None,
-) -> np.ndarray:
-    points = np.asarray(points_px, dtype=float).reshape(-1, 2)
-    if undistort is not None:
-        points = np.asarray(undistort(points), dtype=float)
-    return (points - reference_origin_px) / scale.scale_px_per_mm
-
-
 def _refine_clamp(
     centerline: CenterlinePx, coarse: tuple[float, float]
 ) -> tuple[np.ndarray, float]:
@@ -366,17 +374,27 @@ def full_reference(
     grey = _grey(image)
     threshold = parameters.threshold if parameters.threshold is not None else auto_threshold(grey)
     undistort = None
+    offset = np.asarray(parameters.crop_origin_px, dtype=float)
     if camera is not None:
         from calibration.undistort import undistort_points
-
-        offset = np.asarray(parameters.crop_origin_px, dtype=float)
 
         def undistort(points_px: np.ndarray) -> np.ndarray:
             return undistort_points(camera, np.asarray(points_px, float) + offset)
 
+    elif parameters.plane is not None and np.any(offset != 0):
+        # The board image is a whole frame: put cropped points back in its pixels.
+        def undistort(points_px: np.ndarray) -> np.ndarray:
+            return np.asarray(points_px, float) + offset
+
     circle = None
     try:
-        if parameters.scale_px_per_mm is not None:
+        if parameters.plane is not None:
+            scale = None  # from the plane, once the clamp is known
+            try:
+                circle = find_reference_circle(grey, threshold=threshold)
+            except MetrologyError:
+                circle = None
+        elif parameters.scale_px_per_mm is not None:
             scale = _scale_from_value(
                 parameters.scale_px_per_mm, u_scale_px_per_mm=parameters.u_scale_px_per_mm
             )
@@ -415,6 +433,19 @@ def full_reference(
     clamp_undistorted = (
         np.asarray(undistort(clamp[None, :]), float)[0] if undistort is not None else clamp
     )
+    converter = None
+    if parameters.plane is not None:
+        plane = parameters.plane
+        local = plane.scale_px_per_mm(clamp_undistorted)
+        u_local = plane.u_scale_px_per_mm(clamp_undistorted)
+        scale = Scale(
+            scale_px_per_mm=local,
+            u_scale_px_per_mm=u_local,
+            source="plane board",
+            parallax_corrected=False,
+            budget={"plane_fit": u_local},
+        )
+        converter = plane.sample_plane_converter(clamp_undistorted)
     partial_reference = FullReference(
         threshold=float(threshold),
         scale=scale,
@@ -428,9 +459,10 @@ def full_reference(
         tip0_cov_mm2=np.zeros((2, 2)),
         u_calibration_px=_calibration_term(camera),
         undistort=undistort,
+        plane_converter=converter,
     )
     draws = None
-    if camera is not None and circle is not None:
+    if camera is not None and circle is not None and converter is None:
         draws = draw_calibrations(
             camera,
             circle_centre_px=circle.centre_px,
@@ -515,11 +547,10 @@ def measure_full_frame(
         return _missing("centerline_failed", str(error))
     scale = reference.scale
     s = scale.scale_px_per_mm
-    origin = reference.clamp_undistorted_px
-    body = _to_mm(centerline.points_px, origin, scale, reference.undistort)
+    body = reference.points_to_mm(centerline.points_px)
     body[0] = 0.0  # the clamp point C itself, by definition the origin
     tip_px = centerline.tip_px
-    tip_raw_mm = _to_mm(tip_px, origin, scale, reference.undistort)[0]
+    tip_raw_mm = reference.points_to_mm(tip_px)[0]
     try:
         shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=_knot_spacing_mm(parameters, s))
     except MetrologyError as error:

@@ -7,6 +7,7 @@ drives it and writes ``measurements.csv`` row by row and ``run.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import sys
 import time
@@ -150,7 +151,19 @@ class MeasureSettings:
             record["paper"] = asdict(self.paper)
             record["paper_preprocess"] = _describe(self.preprocess)
         if self.uses_full:
-            record["full"] = asdict(self.full)
+            record["full"] = asdict(dataclasses.replace(self.full, plane=None))
+            plane = self.full.plane
+            record["full"]["plane"] = (
+                None
+                if plane is None
+                else {
+                    "board": plane.board,
+                    "image": plane.source,
+                    "corners": plane.n_corners,
+                    "residual_rms_mm": plane.residual_rms_mm,
+                    "homography_px_to_mm": plane.homography.tolist(),
+                }
+            )
             record["full_threshold_method"] = (
                 "user" if self.full.threshold is not None else "otsu (reference frame)"
             )
@@ -390,11 +403,10 @@ def _scale_record(references: References, settings: MeasureSettings) -> dict[str
     if references.full is not None:
         scale = references.full.scale
         record["full"] = {
-            "method": (
-                "sub-pixel ellipse fit of the circle"
-                if scale.source == "circle"
-                else "given with --scale-px-per-mm"
-            ),
+            "method": {
+                "circle": "sub-pixel ellipse fit of the circle",
+                "plane board": "homography of a board laid in the sample plane",
+            }.get(scale.source, "given with --scale-px-per-mm"),
             **scale.to_row(),
             "budget_px_per_mm": dict(scale.budget),
             "lens_corrected": settings.camera is not None,
