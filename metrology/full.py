@@ -157,6 +157,9 @@ class FullReference:
         (:mod:`metrology.calibration_terms`).
     tip0_draws_mm : (K, 2) ndarray or None
         T(0)'s tip point under each drawn lens.
+    length0_mm : float
+        The reference strip's arc length: a frame whose strip is much longer or
+        shorter is flagged (the strip does not stretch).
     plane_converter : callable or None
         Undistorted pixels to sample-plane mm through a plane board's homography
         (:mod:`metrology.plane`); None converts with the scale.
@@ -177,6 +180,7 @@ class FullReference:
     calibration_draws: CalibrationDraws | None = field(default=None, repr=False)
     tip0_draws_mm: np.ndarray | None = field(default=None, repr=False)
     plane_converter: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+    length0_mm: float = 0.0
 
     def points_to_mm(self, points_px: np.ndarray) -> np.ndarray:
         """Sample-plane mm of frame pixels (lens-corrected, relative to C)."""
@@ -327,6 +331,12 @@ MIN_KNOT_SPACING_PX = 40.0
 
 def _knot_spacing_mm(parameters: FullParameters, scale_px_per_mm: float) -> float:
     return max(parameters.knot_spacing_mm, MIN_KNOT_SPACING_PX / scale_px_per_mm)
+
+
+#: Largest relative change of the arc length from the reference frame's before a
+#: frame is flagged: the strip does not stretch; a lost piece or a joined speck
+#: changes it by far more than the measurement's 0.1 %.
+MAX_LENGTH_CHANGE = 0.03
 
 
 def _calibration_term(camera: Any | None) -> float:
@@ -480,6 +490,7 @@ def full_reference(
         raise MetrologyError(f"{frame_name}: {result.message}")
     return replace(
         partial_reference,
+        length0_mm=float(result.shape.length_mm),
         phi0_rad=float(result.shape.phi_rad[0]),
         u_phi0_rad=float(result.shape.u_phi0_rad),
         tip0_mm=result.tip_mm,
@@ -658,11 +669,27 @@ def measure_full_frame(
     values["tip_path_mm"], values["tip_path_mm_u"] = math.nan, math.nan
 
     status, message = "ok", ""
+    length_change = (
+        abs(arc - reference.length0_mm) / reference.length0_mm if reference.length0_mm > 0 else 0.0
+    )
     if strip.touches_border:
         status = "strip_leaves_image"
         message = (
             "the strip reaches the image border: the tip may be outside the frame, and "
             "the arc length covers only what is visible"
+        )
+    elif strip.ambiguous:
+        status = "ambiguous_strip"
+        message = (
+            "more than one dark piece could continue the strip across a gap: the one "
+            "nearest its end was joined; check this frame"
+        )
+    elif length_change > MAX_LENGTH_CHANGE:
+        status = "length_changed"
+        message = (
+            f"the strip's length differs from the reference frame's by "
+            f"{100 * length_change:.1f}% (a strip does not stretch): a piece was lost "
+            "or something else was joined to it"
         )
     elif strip.n_fragments > 1:
         message = f"the strip was joined from {strip.n_fragments} pieces across small gaps"

@@ -77,12 +77,15 @@ class StripMask:
         the image.
     has_hole : bool
         The mask encloses background (the strip touches itself): a loop.
+    ambiguous : bool
+        More than one fragment could have continued the strip across a gap.
     """
 
     mask: np.ndarray
     n_fragments: int
     touches_border: bool
     has_hole: bool
+    ambiguous: bool = False
 
 
 def find_clamp(dark: np.ndarray, *, min_run_px: int = 2) -> tuple[float, float]:
@@ -184,6 +187,7 @@ def segment_strip(
         )
     chosen = {first}
     passed: set[int] = set()  # dust or blobs beside the end: looked at, not joined
+    ambiguous = False
     mask = labels == first
     # Join fragments that continue the strip beyond small gaps, nearest first; a speck
     # in the gap does not stop the search for the fragment beyond it.
@@ -208,13 +212,61 @@ def segment_strip(
         if reach_fragment <= reach_strip:
             passed.add(candidate)  # it does not lead away from the clamp
             continue
+        rivals = _continuations(
+            labels,
+            stats,
+            end,
+            clamp_px,
+            reach_strip,
+            chosen | passed | {candidate},
+            max_gap_px=max_gap_px,
+            min_fragment_px=min_fragment_px,
+        )
+        ambiguous = ambiguous or bool(rivals)
         chosen.add(candidate)
         mask |= fragment
     height, width = mask.shape
     touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
     filled = _fill_holes(mask)
     has_hole = bool((filled & ~mask).sum() > 0)
-    return StripMask(mask=mask, n_fragments=len(chosen), touches_border=touches, has_hole=has_hole)
+    return StripMask(
+        mask=mask,
+        n_fragments=len(chosen),
+        touches_border=touches,
+        has_hole=has_hole,
+        ambiguous=ambiguous,
+    )
+
+
+def _continuations(
+    labels: np.ndarray,
+    stats: np.ndarray,
+    end: np.ndarray,
+    clamp_px: tuple[float, float],
+    reach_strip: float,
+    excluded: set[int],
+    *,
+    max_gap_px: float,
+    min_fragment_px: int,
+) -> list[int]:
+    """Other fragments that could equally continue the strip from ``end``."""
+    u, v = end
+    r = int(np.ceil(max_gap_px + 1.0))
+    height, width = labels.shape
+    window = labels[
+        max(int(v) - r, 0) : min(int(v) + r + 1, height),
+        max(int(u) - r, 0) : min(int(u) + r + 1, width),
+    ]
+    rivals = []
+    for label in np.unique(window):
+        if label == 0 or label in excluded or stats[label, cv2.CC_STAT_AREA] < min_fragment_px:
+            continue
+        rows, cols = np.nonzero(labels == label)
+        near = np.hypot(cols - u, rows - v).min() <= max_gap_px + 1.0
+        leads = np.hypot(cols - clamp_px[0], rows - clamp_px[1]).max() > reach_strip
+        if near and leads:
+            rivals.append(int(label))
+    return rivals
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:

@@ -264,3 +264,32 @@ def test_threshold_command(capsys, bending_frames, tmp_path):
     # Between the dark objects (30-50) and the white background (235).
     assert 60 < suggested < 200
     assert plot.stat().st_size > 5000
+
+
+def test_a_strip_cut_short_is_flagged_not_measured_silently(capsys, tmp_path):
+    folder = tmp_path / "frames"
+
+    def cut(image):
+        image[120:135, 240:260] = 235  # a 15 px gap: more than a joinable gap
+
+    write_frames(folder, [scene(), scene(extra=cut)])
+    out = tmp_path / "out"
+    assert run(capsys, "measure", folder, "--out", out, "--mode", "full")[0] == 0
+    second = rows(out)[1]
+    assert second["status"] == "length_changed"
+    assert "does not stretch" in second["message"]
+
+
+def test_two_pieces_that_could_continue_the_strip_are_ambiguous(capsys, tmp_path):
+    folder = tmp_path / "frames"
+
+    def fork(image):
+        image[151:185, 230:270] = 235  # cut the strip short at v = 151...
+        # ...and put two pieces a few px beyond, either of which could continue it.
+        cv2.line(image, (246, 155), (236, 185), (50, 50, 50), 4, cv2.LINE_AA)
+        cv2.line(image, (254, 155), (264, 185), (50, 50, 50), 4, cv2.LINE_AA)
+
+    write_frames(folder, [scene(), scene(extra=fork)])
+    out = tmp_path / "out"
+    assert run(capsys, "measure", folder, "--out", out, "--mode", "full")[0] == 0
+    assert rows(out)[1]["status"] == "ambiguous_strip"
