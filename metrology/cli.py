@@ -1,8 +1,10 @@
 """ipmc: calibrated camera metrology of bending IPMC actuators.
 
-Measure tip displacement and bending angle of a clamped strip filmed against a
-printed reference circle, frame by frame; render scenes with exact ground
-truth; compare series. Run ``ipmc COMMAND --help`` for each command.
+Calibrate a camera; measure a clamped strip filmed against a printed reference
+circle, frame by frame, with the paper's method ('paper' mode) or its whole
+shape at any bending angle with uncertainties ('full' mode); render scenes
+with exact ground truth and validate against them; compare series. Run
+'ipmc COMMAND --help' for each command.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def _add_frame_selection(parser: argparse.ArgumentParser) -> None:
         "--stop",
         type=int,
         default=None,
-        help="stop before this source frame index (default: the end)",
+        help="stop before this source frame index (None: the end)",
     )
     group.add_argument("--step", type=int, default=1, help="read every STEP-th frame")
     group.add_argument(
@@ -500,7 +502,7 @@ def _register_demo(subparsers) -> None:
     parser = _add_command(
         subparsers,
         "demo",
-        summary="render the 'paper' scene, measure it and compare with the truth",
+        summary="render scenes with exact truth, calibrate, measure both modes, compare",
         example=(
             "  ipmc demo\n"
             "  ipmc demo --out /tmp/demo\n"
@@ -662,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
             "examples:\n"
-            "  ipmc demo                          render, measure and compare a scene\n"
+            "  ipmc demo                          render, calibrate, measure, compare\n"
             "  ipmc measure clip.mp4 --out res    measure a video in the paper's mode\n"
             "  ipmc synth paper --out scene       render a scene with ground truth"
         ),
