@@ -56,6 +56,9 @@ from calibration.errors import SolverError
 from calibration.model import CameraModel, image_grid
 from calibration.solve import CalibrationResult, quality_warnings, rms_px
 
+#: Fewest views with which the board warp is solved (see ``calibrate_mrcal``).
+MIN_VIEWS_FOR_WARP = 8
+
 __all__ = ["calibrate_mrcal", "splined_lensmodel_for"]
 
 
@@ -186,7 +189,8 @@ def calibrate_mrcal(
     reject_outliers : bool
         mrcal's per-corner outlier rejection.
     board_warp : bool
-        Solve for ``calobject_warp`` (board flatness), reported in mm.
+        Solve for ``calobject_warp`` (board flatness), reported in mm; skipped,
+        with a warning, below ``MIN_VIEWS_FOR_WARP`` views.
     splined_knots : (int, int)
         Knots across and down for ``'splined'`` (mrcal suggests 30 x 20 for a
         final calibration; 16 x 12 is faster).
@@ -291,8 +295,11 @@ def calibrate_mrcal(
         do_optimize_intrinsics_distortions=True,
         do_apply_outlier_rejection=bool(reject_outliers),
     )
-    # Stage 3: with the board warp.
-    if board_warp:
+    # Stage 3: with the board warp, when there are views enough to tell a warp from
+    # the lens (with a handful the warp and the distortion trade off freely: on
+    # OpenCV's 4 tutorial photos, fx fell from 438 to 87 px).
+    warp_skipped = board_warp and len(views) < MIN_VIEWS_FOR_WARP
+    if board_warp and not warp_skipped:
         stats = _optimize(
             inputs,
             log,
@@ -356,6 +363,7 @@ def _result(
     uncertainty_grid,
     min_inliers_per_view,
     log,
+    warp_skipped=False,
 ) -> CalibrationResult:
     import mrcal
 
@@ -440,6 +448,11 @@ def _result(
         mrcal_lensmodel, mrcal_intrinsics = lensmodel, None
     warp = inputs.get("calobject_warp")
     warnings = quality_warnings(intrinsics_std, camera_matrix)
+    if warp_skipped:
+        warnings.append(
+            f"board warp not solved: {len(views)} views (it needs {MIN_VIEWS_FOR_WARP} or "
+            "more to be told apart from the lens distortion)"
+        )
     focal = float(np.mean(np.diag(camera_matrix)[:2]))
     focal_seed = float(np.mean(np.diag(seed_model.camera_matrix)[:2]))
     if abs(focal / focal_seed - 1.0) > 0.10:
@@ -447,7 +460,7 @@ def _result(
             f"mrcal's focal length ({focal:.1f} px) is "
             f"{100 * (focal / focal_seed - 1):+.0f} % from "
             f"OpenCV's ({focal_seed:.1f} px) on the same views: the views do not constrain it; "
-            "add views tilted 30-45 degrees at several distances, or try --board-warp off"
+            "add views tilted 30-45 degrees at several distances, or try --no-board-warp"
         )
     details = {
         "n_corners": n_inliers + n_outliers,
