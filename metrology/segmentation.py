@@ -140,10 +140,24 @@ def _component_at(labels: np.ndarray, point: tuple[float, float], radius_px: flo
     return int(window[rows[nearest], cols[nearest]])
 
 
-def _far_end(points: np.ndarray, clamp: tuple[float, float]) -> np.ndarray:
-    """The component pixel farthest from the clamp (a cheap tip estimate)."""
-    distance = np.hypot(points[:, 0] - clamp[0], points[:, 1] - clamp[1])
-    return points[int(np.argmax(distance))]
+def _far_end(mask: np.ndarray, start_px: tuple[float, float]) -> np.ndarray:
+    """The pixel of ``mask`` farthest along it from the one nearest ``start_px``.
+
+    The geodesic distance inside the mask (not the straight one, which for a
+    strip curled past 180 degrees points at its middle, not its tip).
+    """
+    clamp = start_px
+    from skimage.graph import MCP_Geometric
+
+    rows, cols = np.nonzero(mask)
+    v0, u0 = rows.min(), cols.min()
+    window = mask[v0 : rows.max() + 1, u0 : cols.max() + 1]
+    local = np.column_stack([rows - v0, cols - u0])
+    start = local[np.argmin(np.hypot(cols - clamp[0], rows - clamp[1]))]
+    distances, _ = MCP_Geometric(np.where(window, 1.0, np.inf)).find_costs([tuple(start)])
+    distances = np.where(np.isfinite(distances) & window, distances, -1.0)
+    far = np.unravel_index(int(np.argmax(distances)), distances.shape)
+    return np.array([far[1] + u0, far[0] + v0], dtype=float)
 
 
 def segment_strip(
@@ -191,10 +205,8 @@ def segment_strip(
     mask = labels == first
     # Join fragments that continue the strip beyond small gaps, nearest first; a speck
     # in the gap does not stop the search for the fragment beyond it.
+    end = _far_end(mask, clamp_px)
     while True:
-        rows, cols = np.nonzero(mask)
-        points = np.column_stack([cols, rows]).astype(float)
-        end = _far_end(points, clamp_px)
         candidate = _component_at(
             np.where(np.isin(labels, list(chosen | passed)), 0, labels),
             tuple(end),
@@ -225,6 +237,8 @@ def segment_strip(
         ambiguous = ambiguous or bool(rivals)
         chosen.add(candidate)
         mask |= fragment
+        # The strip now ends where the joined piece does, along the piece.
+        end = _far_end(fragment, (float(end[0]), float(end[1])))
     height, width = mask.shape
     touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
     filled = _fill_holes(mask)

@@ -347,3 +347,16 @@ def test_loop_has_a_hole() -> None:
     open_curl = dark.copy()
     open_curl[40:51, 30:40] = False
     assert not segment_strip(open_curl, clamp_px=CLAMP).has_hole
+
+
+def test_far_end_follows_a_curled_strip() -> None:
+    from metrology.segmentation import _far_end
+
+    # Down 60 rows, across 30 columns, back up 50: the tip (top right) is nearer
+    # the clamp in a straight line than the bend is, but farthest along the strip.
+    mask = np.zeros((80, 60), bool)
+    mask[0:60, 10:14] = True
+    mask[56:60, 10:44] = True
+    mask[10:60, 40:44] = True
+    u, v = _far_end(mask, (12.0, -0.5))
+    assert v == 10 and 40 <= u <= 43
