@@ -235,6 +235,8 @@ class FullResult:
         The fitted shape.
     centerline : CenterlinePx or None
         The measured centerline in the frame's pixels.
+    strip_mask : (H, W) ndarray of bool or None
+        The strip's pixels, to follow into the next frame.
     """
 
     status: str
@@ -247,6 +249,7 @@ class FullResult:
     centerline: CenterlinePx | None = None
     n_fragments: int = 0
     body_mm: np.ndarray | None = field(default=None, repr=False)
+    strip_mask: np.ndarray | None = field(default=None, repr=False)
     tip_draws_mm: np.ndarray | None = field(default=None, repr=False)
     tip_raw_mm: np.ndarray | None = field(default=None, repr=False)
     u_tip_along_mm: float = 0.0
@@ -513,7 +516,11 @@ def _missing(status: str, message: str) -> FullResult:
 
 
 def measure_full_frame(
-    image: np.ndarray, reference: FullReference, *, parameters: FullParameters
+    image: np.ndarray,
+    reference: FullReference,
+    *,
+    parameters: FullParameters,
+    previous_mask: np.ndarray | None = None,
 ) -> FullResult:
     """Measure one frame in ``full`` mode; never raises for a bad frame.
 
@@ -526,6 +533,9 @@ def measure_full_frame(
     image : (H, W, 3) ndarray of uint8 (BGR) or (H, W) grey
     reference : FullReference
     parameters : FullParameters
+    previous_mask : (H, W) ndarray of bool, optional
+        The strip's mask in the previous frame measured, followed where the
+        segmentation alone is ambiguous (``FullResult.strip_mask``).
 
     Returns
     -------
@@ -535,7 +545,7 @@ def measure_full_frame(
     dark = _dark_mask(grey, reference.threshold, reference.circle)
     coarse = (float(reference.clamp_px[0]), float(reference.clamp_px[1]))
     try:
-        strip = segment_strip(dark, clamp_px=coarse)
+        strip = segment_strip(dark, clamp_px=coarse, previous_mask=previous_mask)
     except MetrologyError as error:
         return _missing("no_strip", str(error))
     if _touches_circle(strip.mask, reference.circle):
@@ -701,6 +711,7 @@ def measure_full_frame(
         tip_cov_mm2=tip_cov,
         tip_tangent=tangent,
         body_mm=body,
+        strip_mask=strip.mask,
         tip_raw_mm=tip_raw_mm,
         tip_draws_mm=None if calibration is None else calibration["tips"],
         u_tip_along_mm=u_along_mm,

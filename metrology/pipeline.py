@@ -270,6 +270,7 @@ def measure_frames(
     """
     path = TipPath()
     rng = np.random.default_rng(settings.seed)
+    previous_mask = None  # the strip in the last frame measured, followed frame to frame
     reference_scale = references.full.scale if references.full is not None else None
     for frame in source:
         row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
@@ -299,8 +300,13 @@ def measure_frames(
                 row["paper_status"] = result.status
         if settings.uses_full:
             full_result = measure_full_frame(
-                frame.image, references.full, parameters=settings.full
+                frame.image,
+                references.full,
+                parameters=settings.full,
+                previous_mask=previous_mask,
             )
+            if full_result.strip_mask is not None:
+                previous_mask = full_result.strip_mask
             values = dict(full_result.values)
             if full_result.tip_mm is not None:
                 length, u_length = path.advance(

@@ -167,6 +167,7 @@ def segment_strip(
     max_gap_px: float = 6.0,
     min_fragment_px: int = 6,
     clamp_radius_px: float = 4.0,
+    previous_mask: np.ndarray | None = None,
 ) -> StripMask:
     """Select the strip's pixels: the dark component at the clamp, plus fragments.
 
@@ -182,6 +183,10 @@ def segment_strip(
         Smallest fragment (pixels) joined; smaller blobs are dust.
     clamp_radius_px : float
         How close to C the strip's first component must come.
+    previous_mask : (H, W) ndarray of bool, optional
+        The strip in the previous frame: when more than one piece could continue
+        the strip across a gap, the one where the strip was is followed; only
+        when that does not decide is the frame ambiguous.
 
     Returns
     -------
@@ -234,7 +239,10 @@ def segment_strip(
             max_gap_px=max_gap_px,
             min_fragment_px=min_fragment_px,
         )
-        ambiguous = ambiguous or bool(rivals)
+        if rivals:
+            candidate, decided = _follow(labels, [candidate, *rivals], previous_mask)
+            ambiguous = ambiguous or not decided
+            fragment = labels == candidate
         chosen.add(candidate)
         mask |= fragment
         # The strip now ends where the joined piece does, along the piece.
@@ -250,6 +258,33 @@ def segment_strip(
         has_hole=has_hole,
         ambiguous=ambiguous,
     )
+
+
+#: Growth of the previous frame's strip, px, within which a piece counts as where
+#: the strip was.
+TRACKING_MARGIN_PX = 8
+
+
+def _follow(
+    labels: np.ndarray, candidates: list[int], previous_mask: np.ndarray | None
+) -> tuple[int, bool]:
+    """Of pieces that could each continue the strip, the one where it was last frame.
+
+    Returns the chosen label and whether the previous frame decided it (the best
+    piece overlaps the previous strip, grown by :data:`TRACKING_MARGIN_PX`, at
+    least twice as much as any other). Without a previous frame, the nearest
+    piece (the first) is kept, undecided.
+    """
+    if previous_mask is None:
+        return candidates[0], False
+    grown = cv2.dilate(
+        previous_mask.astype(np.uint8),
+        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * TRACKING_MARGIN_PX + 1,) * 2),
+    ).astype(bool)
+    overlaps = [int(np.count_nonzero(grown & (labels == label))) for label in candidates]
+    order = np.argsort(overlaps)[::-1]
+    best, second = overlaps[order[0]], overlaps[order[1]] if len(order) > 1 else 0
+    return candidates[order[0]], best > 0 and best >= 2 * second
 
 
 def _continuations(

@@ -293,3 +293,27 @@ def test_two_pieces_that_could_continue_the_strip_are_ambiguous(capsys, tmp_path
     out = tmp_path / "out"
     assert run(capsys, "measure", folder, "--out", out, "--mode", "full")[0] == 0
     assert rows(out)[1]["status"] == "ambiguous_strip"
+
+
+def test_the_strip_is_followed_from_the_previous_frame(capsys, tmp_path):
+    folder = tmp_path / "frames"
+
+    def gap(image):
+        image[150:156, 240:262] = 235  # a 6 px gap: the piece below continues it
+
+    def gap_and_rival(image):
+        gap(image)
+        # A second piece in the gap's reach, off to the side: it could continue the
+        # strip too, but the strip was not there in the previous frame.
+        cv2.line(image, (256, 152), (285, 152), (50, 50, 50), 4, cv2.LINE_AA)
+
+    write_frames(folder, [scene(), scene(extra=gap), scene(extra=gap_and_rival)])
+    out = tmp_path / "out"
+    assert run(capsys, "measure", folder, "--out", out, "--mode", "full")[0] == 0
+    table = rows(out)
+    assert [row["status"] for row in table] == ["ok", "ok", "ok"]
+    assert [row["strip_fragments"] for row in table] == ["1", "2", "2"]
+    # The followed piece is the straight one: the length is the unbroken strip's.
+    assert float(table[2]["arc_length_mm"]) == pytest.approx(
+        float(table[0]["arc_length_mm"]), rel=0.01
+    )
