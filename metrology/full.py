@@ -320,11 +320,20 @@ def _refine_clamp(
     return np.array([slope * coarse[1] + intercept, coarse[1]]), max(u_clamp, 0.01)
 
 
-#: Standard uncertainty of the tip's end model, px: the half-darkness crossing
-#: takes the strip's end as square and the blur as symmetric; a rounded or
-#: chamfered end, anti-aliasing and the pixel grid move it by about a tenth of
-#: pixel (measured against rendered truth, see ``ipmc validate``).
-END_MODEL_PX = 0.08
+#: The tip's end model, px. The half-darkness crossing takes the strip's end as
+#: square and the blur as symmetric; against rendered truth (``ipmc validate``)
+#: its error has two parts. One moves the tip alike in every frame, in image
+#: coordinates (it cancels in displacements and in the tip path): END_COMMON_PX.
+#: The other varies with the strip's shape and acts along each frame's own tip
+#: tangent: END_FRAME_PX. Together they are about a tenth of a pixel.
+END_COMMON_PX = 0.05
+END_FRAME_PX = 0.04
+END_MODEL_PX = math.hypot(END_COMMON_PX, END_FRAME_PX)
+
+#: The arc length's end-model term, px: the along-strip error of the tip, plus the
+#: fit's shortening of tightly curled strips (measured from +0.06 px straight to
+#: -0.17 px at 300 degrees against rendered truth).
+ARC_END_MODEL_PX = 0.1
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -583,20 +592,17 @@ def measure_full_frame(
     tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
     normal = np.array([tangent[1], -tangent[0]])
     u_along_mm = centerline.u_tip_along_px / s
-    u_end_model_mm = END_MODEL_PX / s
-    # Random part (noise, fit, calibration); the end model's offset along the tip
-    # tangent and the clamp's position are the same in every frame, so they are kept
-    # apart: they cancel in displacements and in the tip path.
+    # Per-frame part (noise, fit, calibration, the shape-dependent end model along
+    # the tip's tangent); the end model's common offset and the clamp's position are
+    # the same in every frame, so they are kept apart: they cancel in displacements
+    # and in the tip path.
     tip_cov = (
-        u_along_mm**2 * np.outer(tangent, tangent)
+        (u_along_mm**2 + (END_FRAME_PX / s) ** 2) * np.outer(tangent, tangent)
         + shape.u_tip_across_mm**2 * np.outer(normal, normal)
         + (reference.u_calibration_px / s) ** 2 * np.eye(2)
     )
-    tip_cov_total = (
-        tip_cov
-        + u_end_model_mm**2 * np.outer(tangent, tangent)
-        + (reference.u_clamp_px / s) ** 2 * np.eye(2)
-    )
+    common_cov = (END_COMMON_PX / s) ** 2 * np.eye(2)
+    tip_cov_total = tip_cov + common_cov + (reference.u_clamp_px / s) ** 2 * np.eye(2)
     calibration = _calibration_spread(reference, centerline, s)
     if calibration is not None:
         tip_cov_total = tip_cov_total + calibration["tip_cov"]
@@ -611,8 +617,7 @@ def measure_full_frame(
     values["tip_y_mm_u"] = with_scale(tip[1], math.sqrt(tip_cov_total[1, 1]))
 
     displacement = tip - reference.tip0_mm
-    end_offset = u_end_model_mm * (tangent - reference.tip0_tangent)
-    displacement_cov = tip_cov + reference.tip0_cov_mm2 + np.outer(end_offset, end_offset)
+    displacement_cov = tip_cov + reference.tip0_cov_mm2
     if calibration is not None and "displacement_cov" in calibration:
         displacement_cov = displacement_cov + calibration["displacement_cov"]
     length = float(np.hypot(*displacement))
@@ -645,12 +650,7 @@ def measure_full_frame(
     values["theta_tip_deg_u"] = math.degrees(u_theta)
 
     gamma, u_gamma = _chord_angle(
-        reference.tip0_mm,
-        reference.tip0_cov_mm2,
-        tip,
-        tip_cov,
-        u_end_model_mm * reference.tip0_tangent,
-        u_end_model_mm * tangent,
+        reference.tip0_mm, reference.tip0_cov_mm2, tip, tip_cov, common_cov
     )
     if calibration is not None and "u_chord_deg" in calibration:
         u_gamma = math.hypot(u_gamma, calibration["u_chord_deg"])
@@ -659,7 +659,7 @@ def measure_full_frame(
     arc = shape.length_mm
     u_arc_local = math.sqrt(
         u_along_mm**2
-        + u_end_model_mm**2
+        + (ARC_END_MODEL_PX / s) ** 2
         + (reference.u_clamp_px / s) ** 2
         + (0.0 if calibration is None else calibration["u_length"] ** 2)
     )
@@ -755,14 +755,12 @@ def _chord_angle(
     cov0: np.ndarray,
     tip: np.ndarray,
     cov: np.ndarray,
-    offset0: np.ndarray,
-    offset: np.ndarray,
+    common_cov: np.ndarray,
 ) -> tuple[float, float]:
     """The paper's gamma at C (the origin) from sub-pixel tips, and its uncertainty.
 
-    ``cov0`` and ``cov`` are the tips' independent covariances; ``offset0`` and
-    ``offset`` the end-model offsets of one standard uncertainty, which move
-    both tips together.
+    ``cov0`` and ``cov`` are the tips' own covariances; ``common_cov`` that of
+    an offset that moves both tips together.
     """
 
     def gamma(a: np.ndarray, b: np.ndarray) -> float:
@@ -780,8 +778,7 @@ def _chord_angle(
         gradient[k] = (gamma(up[:2], up[2:]) - gamma(down[:2], down[2:])) / (2 * step)
     covariance = np.zeros((4, 4))
     covariance[:2, :2], covariance[2:, 2:] = cov0, cov
-    common = np.concatenate([offset0, offset])
-    covariance += np.outer(common, common)
+    covariance += np.block([[common_cov, common_cov], [common_cov, common_cov]])
     return value, math.sqrt(max(float(gradient @ covariance @ gradient), 0.0))
 
 
@@ -844,14 +841,25 @@ class TipPath:
 MONTE_CARLO_QUANTITIES = tuple(name for name in FULL_QUANTITIES if name != "tip_path_mm")
 
 
-def _shape_quantities(shape: ShapeFit, tip0: np.ndarray, phi0: float) -> dict[str, float]:
-    """The scalar quantities of one fitted shape (no uncertainties)."""
+def _shape_quantities(
+    shape: ShapeFit,
+    tip0: np.ndarray,
+    phi0: float,
+    *,
+    tip_offset: np.ndarray | None = None,
+    length_offset: float = 0.0,
+) -> dict[str, float]:
+    """The scalar quantities of one fitted shape (no uncertainties); ``tip_offset``
+    and ``length_offset`` are end-model errors the fit does not see."""
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
+    if tip_offset is not None:
+        tip = tip + tip_offset
     displacement = tip - tip0
     axis = np.array([math.sin(phi0), math.cos(phi0)])
     axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
     cross = tip0[0] * tip[1] - tip0[1] * tip[0]
-    mean_k = shape.theta_tip_rad / shape.length_mm
+    length = shape.length_mm + length_offset
+    mean_k = shape.theta_tip_rad / length
     return {
         "tip_x_mm": float(tip[0]),
         "tip_y_mm": float(tip[1]),
@@ -860,7 +868,7 @@ def _shape_quantities(shape: ShapeFit, tip0: np.ndarray, phi0: float) -> dict[st
         "axial_mm": float(displacement @ axis),
         "theta_tip_deg": math.degrees(shape.theta_tip_rad),
         "chord_angle_deg": math.degrees(math.atan2(abs(cross), float(tip0 @ tip))),
-        "arc_length_mm": shape.length_mm,
+        "arc_length_mm": length,
         "mean_curvature_per_mm": mean_k,
         "max_curvature_per_mm": shape.max_curvature_per_mm,
         "radius_mm": 1.0 / mean_k if mean_k != 0 else math.inf,
@@ -919,8 +927,10 @@ def monte_carlo_uncertainties(
     eigenvalues, eigenvectors = np.linalg.eigh(toeplitz(correlation))
     factor = eigenvectors * np.sqrt(np.clip(eigenvalues, 0.0, None))
     tangent = result.tip_tangent
-    tangent0 = reference.tip0_tangent
-    u_end = END_MODEL_PX / s
+    u_common = END_COMMON_PX / s
+    u_frame = END_FRAME_PX / s
+    # The arc length's end term is larger than the tip's along-strip one.
+    u_arc_extra = math.sqrt(max(ARC_END_MODEL_PX**2 - END_FRAME_PX**2, 0.0)) / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
@@ -933,9 +943,12 @@ def monte_carlo_uncertainties(
         points[1:] += u_cal * rng.standard_normal((n, 2)) / math.sqrt(max(n, 1))
         shift = u_clamp * rng.standard_normal(2)
         points[1:] += shift
-        end = u_end * rng.standard_normal()
-        tip = tip_raw + shift + (result.u_tip_along_mm * rng.standard_normal() + end) * tangent
-        tip0 = reference.tip0_mm + chol0 @ rng.standard_normal(2) + end * tangent0
+        common = u_common * rng.standard_normal(2)
+        along = math.hypot(result.u_tip_along_mm, u_frame) * rng.standard_normal()
+        # The fit uses the tip only for its distance along the strip: the common
+        # offset moves the fitted end as a whole, after the fit.
+        tip = tip_raw + shift + along * tangent
+        tip0 = reference.tip0_mm + chol0 @ rng.standard_normal(2) + common
         ratio = s / (s + u_s * rng.standard_normal())
         try:
             sample = fit_shape(
@@ -943,7 +956,13 @@ def monte_carlo_uncertainties(
             )
         except MetrologyError:
             continue
-        values = _shape_quantities(sample, tip0 * ratio, reference.phi0_rad)
+        values = _shape_quantities(
+            sample,
+            tip0 * ratio,
+            reference.phi0_rad,
+            tip_offset=common * ratio,
+            length_offset=u_arc_extra * rng.standard_normal() * ratio,
+        )
         for name in MONTE_CARLO_QUANTITIES:
             draws[name].append(values[name])
     return {

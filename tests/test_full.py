@@ -21,9 +21,9 @@ from metrology.validate import run_validation
 
 @pytest.fixture(scope="module")
 def sweep_validation(tmp_path_factory):
-    """A 25-frame sweep, 0 to 300 degrees, camera calibrated from rendered views."""
+    """The 31-frame sweep, 0 to 300 degrees, camera calibrated from rendered views."""
     out = tmp_path_factory.mktemp("validation") / "sweep"
-    return run_validation(out, preset="sweep", n_frames=25, calibration_views=20, plot=False)
+    return run_validation(out, preset="sweep", n_frames=31, calibration_views=20, plot=False)
 
 
 def _quantity(report, label, mode="full"):
@@ -65,7 +65,14 @@ def test_the_papers_method_breaks_where_full_mode_does_not(sweep_validation):
 
 @pytest.mark.parametrize(
     "label",
-    ["tip x (mm)", "tip y (mm)", "chord angle (deg)", "arc length (mm)", "mean curvature (1/mm)"],
+    [
+        "tip x (mm)",
+        "tip y (mm)",
+        "chord angle (deg)",
+        "arc length (mm)",
+        "deflection (mm)",
+        "tip path (mm)",
+    ],
 )
 def test_reported_uncertainty_is_honest(sweep_validation, label):
     summary = _quantity(sweep_validation, label).summary()
@@ -78,16 +85,15 @@ def test_reported_uncertainty_is_honest(sweep_validation, label):
 
 @pytest.mark.parametrize(
     "label",
-    ["displacement (mm)", "deflection (mm)", "axial (mm)", "theta_tip (deg)", "tip path (mm)"],
+    ["displacement (mm)", "axial (mm)", "theta_tip (deg)", "mean curvature (1/mm)"],
 )
 def test_uncertainty_of_the_other_quantities_stays_near_honest(sweep_validation, label):
     summary = _quantity(sweep_validation, label).summary()
-    # Not yet at the 90% / 3x target on this 25-frame sweep (measured: coverage 88-100%,
-    # median U / median |error| 1.8-7.3: the end model's offset, taken as shared by all
-    # frames along each tip's own tangent, is more generous than the errors in the
-    # displacement's components): a guard against the budget getting worse.
-    assert summary["coverage"] >= 0.85
-    assert summary["u_ratio"] <= 8.0
+    # Not yet at the 90% / 3x target: coverage holds (measured 97-100% on this
+    # sweep) but U is generous, median U / median |error| 3.3-4.0 here and up to 5.6
+    # (axial) on the large-angle preset: a guard against the budget getting worse.
+    assert summary["coverage"] >= 0.9  # the target
+    assert summary["u_ratio"] <= 5.0  # not yet the target of 3
 
 
 @pytest.fixture(scope="module")
