@@ -28,6 +28,7 @@ from metrology.calibration_terms import CalibrationDraws, draw_calibrations
 from metrology.centerline import CenterlineError, CenterlinePx, extract_centerline
 from metrology.errors import MetrologyError
 from metrology.plane import PlaneMapping
+from metrology.quantities import SHAPE_QUANTITIES
 from metrology.scale import CircleDetection, Scale, find_reference_circle, scale_from_circle
 from metrology.scale import scale_from_value as _scale_from_value
 from metrology.segmentation import auto_threshold, find_clamp, segment_strip
@@ -43,20 +44,7 @@ __all__ = [
 ]
 
 #: Quantities of ``full`` mode, each written with a ``_u`` standard uncertainty.
-FULL_QUANTITIES = (
-    "tip_x_mm",
-    "tip_y_mm",
-    "displacement_mm",
-    "deflection_mm",
-    "axial_mm",
-    "theta_tip_deg",
-    "chord_angle_deg",
-    "arc_length_mm",
-    "mean_curvature_per_mm",
-    "max_curvature_per_mm",
-    "radius_mm",
-    "tip_path_mm",
-)
+FULL_QUANTITIES = SHAPE_QUANTITIES
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from metrology.quantities import SHAPE_QUANTITIES
 from metrology.synth.shape import Centerline
 
 __all__ = ["TRUTH_COLUMNS", "FrameTruth", "chord_angle_deg", "tip_path_mm"]
@@ -25,18 +26,7 @@ TRUTH_COLUMNS: tuple[str, ...] = (
     "frame",
     "file",
     "time_s",
-    "tip_x_mm",
-    "tip_y_mm",
-    "displacement_mm",
-    "deflection_mm",
-    "axial_mm",
-    "theta_tip_deg",
-    "chord_angle_deg",
-    "arc_length_mm",
-    "mean_curvature_per_mm",
-    "max_curvature_per_mm",
-    "radius_mm",
-    "tip_path_mm",
+    *SHAPE_QUANTITIES,
     "clamp_u_px",
     "clamp_v_px",
     "tip_u_px",
