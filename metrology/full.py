@@ -205,9 +205,11 @@ class FullResult:
     Attributes
     ----------
     status : str
-        ``"ok"``, or why the numbers are missing or partial: ``"no_strip"``,
-        ``"strip_leaves_image"`` (numbers cover what is visible),
-        ``"skeleton_loop"``, ``"centerline_failed"``.
+        ``"ok"``, or why the numbers are missing, partial or to be checked:
+        ``"no_strip"``, ``"strip_touches_circle"``, ``"skeleton_loop"``,
+        ``"centerline_failed"`` (no numbers); ``"strip_leaves_image"`` (numbers
+        cover what is visible); ``"ambiguous_strip"``, ``"length_changed"``
+        (numbers given, the segmentation to be checked).
     message : str
         For people.
     values : dict of str to float
