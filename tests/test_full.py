@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -180,3 +181,30 @@ def test_camera_model_corrects_the_distortion():
     # mm; the true model removes that to the method's own ~0.01 mm.
     assert errors["corrected"] < 0.015
     assert errors["corrected"] < errors["raw"]
+
+
+def test_a_crop_with_a_camera_model_measures_the_same(pinhole_scene):
+    spec, frames, parameters, _ = pinhole_scene
+    matrix = np.array([[spec.fx_px, 0, spec.cx_px], [0, spec.fy_px, spec.cy_px], [0, 0, 1.0]])
+    camera = CameraModel(
+        image_width=spec.image_width_px,
+        image_height=spec.image_height_px,
+        camera_matrix=matrix,
+        distortion_coefficients=np.array([-0.05, 0.02, 0, 0, 0]),
+        lens_model="opencv5",
+        backend="synthetic",
+    )
+    x0, y0 = 30, 0
+    cropped = dataclasses.replace(parameters, crop_origin_px=(x0, y0))
+    whole = full_reference(frames[0][0], parameters=parameters, camera=camera)
+    part = full_reference(frames[0][0][y0:, x0:], parameters=cropped, camera=camera)
+    for image, _ in frames[1:4]:
+        a = measure_full_frame(image, whole, parameters=parameters)
+        b = measure_full_frame(image[y0:, x0:], part, parameters=cropped)
+        # The crop only shifts pixels: the points are moved back before the lens
+        # model. Only the automatic threshold, taken over the cropped frame, differs a
+        # little, which moves the sub-pixel points by far less than their u (1e-4 of a
+        # mm is 0.001 px): a missing shift would be 30 px.
+        for name in ("tip_x_mm", "tip_y_mm", "theta_tip_deg", "arc_length_mm"):
+            assert b.values[name] == pytest.approx(a.values[name], abs=1e-4), name
+        assert b.centerline.tip_px[0] == pytest.approx(a.centerline.tip_px[0] - x0, abs=1e-3)
