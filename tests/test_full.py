@@ -203,8 +203,14 @@ def test_a_crop_with_a_camera_model_measures_the_same(pinhole_scene):
         b = measure_full_frame(image[y0:, x0:], part, parameters=cropped)
         # The crop only shifts pixels: the points are moved back before the lens
         # model. Only the automatic threshold, taken over the cropped frame, differs a
-        # little, which moves the sub-pixel points by far less than their u (1e-4 of a
-        # mm is 0.001 px): a missing shift would be 30 px.
-        for name in ("tip_x_mm", "tip_y_mm", "theta_tip_deg", "arc_length_mm"):
-            assert b.values[name] == pytest.approx(a.values[name], abs=1e-4), name
+        # little, which moves the results by about a hundredth of their u (1e-4 mm is
+        # 0.001 px; theta's u is ~0.1 deg): a missing shift would be 30 px.
+        tolerances = {
+            "tip_x_mm": 1e-4,
+            "tip_y_mm": 1e-4,
+            "arc_length_mm": 1e-4,
+            "theta_tip_deg": 1e-3,
+        }
+        for name, tolerance in tolerances.items():
+            assert b.values[name] == pytest.approx(a.values[name], abs=tolerance), name
         assert b.centerline.tip_px[0] == pytest.approx(a.centerline.tip_px[0] - x0, abs=1e-3)
