@@ -212,23 +212,11 @@ def calibrate_scene_camera(
     Returns the path of the model (``camera.yaml``).
     """
     from calibration.boards import load_board_spec
-    from calibration.model import CameraModel
     from calibration.solve import calibrate_images
     from calibration.synthetic import write_synthetic_calibration_set
+    from metrology.synth.camera import scene_camera_model
 
-    camera_matrix = np.array(
-        [[spec.fx_px, 0.0, spec.cx_px], [0.0, spec.fy_px, spec.cy_px], [0.0, 0.0, 1.0]]
-    )
-    distortion = np.zeros(5)
-    distortion[: len(spec.dist_coeffs)] = spec.dist_coeffs
-    true_camera = CameraModel(
-        image_width=spec.image_width_px,
-        image_height=spec.image_height_px,
-        camera_matrix=camera_matrix,
-        distortion_coefficients=distortion,
-        lens_model="opencv5",
-        backend="synthetic",
-    )
+    true_camera = scene_camera_model(spec)
     write_synthetic_calibration_set(kind, folder, camera=true_camera, n_views=n_views)
     board = load_board_spec(folder / "board.yaml")
     result = calibrate_images(sorted(folder.glob("view_*.png")), board)

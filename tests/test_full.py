@@ -17,6 +17,7 @@ from metrology.full import (
     monte_carlo_uncertainties,
 )
 from metrology.synth import make_preset, render_background, render_frame
+from metrology.synth.camera import scene_camera_model
 from metrology.validate import run_validation
 
 
@@ -154,15 +155,7 @@ def test_monte_carlo_agrees_with_first_order(pinhole_scene):
 def test_camera_model_corrects_the_distortion():
     spec = make_preset("sweep", n_frames=4)
     background = render_background(spec)
-    matrix = np.array([[spec.fx_px, 0, spec.cx_px], [0, spec.fy_px, spec.cy_px], [0, 0, 1.0]])
-    camera = CameraModel(
-        image_width=spec.image_width_px,
-        image_height=spec.image_height_px,
-        camera_matrix=matrix,
-        distortion_coefficients=np.array(spec.dist_coeffs, float),
-        lens_model="opencv5",
-        backend="synthetic",
-    )
+    camera = scene_camera_model(spec)
     parameters = FullParameters(
         circle_offset_mm=spec.background_offset_mm,
         camera_distance_mm=spec.distance_mm,

@@ -10,27 +10,15 @@ import numpy as np
 import pytest
 
 from calibration.boards import parse_board_spec
-from calibration.model import CameraModel
 from calibration.synthetic import render_views
 from metrology.cli import main
 from metrology.errors import MetrologyError
 from metrology.plane import plane_from_board_image
 from metrology.synth import make_preset, write_scene
+from metrology.synth.camera import scene_camera_model
 from metrology.synth.layout import place_scene
 
 BOARD = "checkerboard:9x6:4"
-
-
-def scene_camera(spec) -> CameraModel:
-    matrix = np.array([[spec.fx_px, 0, spec.cx_px], [0, spec.fy_px, spec.cy_px], [0, 0, 1.0]])
-    return CameraModel(
-        image_width=spec.image_width_px,
-        image_height=spec.image_height_px,
-        camera_matrix=matrix,
-        distortion_coefficients=np.array(spec.dist_coeffs, float),
-        lens_model="opencv5",
-        backend="synthetic",
-    )
 
 
 def board_image(spec, camera, *, tilt_deg: float = 0.0) -> np.ndarray:
@@ -49,7 +37,7 @@ def board_image(spec, camera, *, tilt_deg: float = 0.0) -> np.ndarray:
 @pytest.mark.parametrize("tilt_deg", [0.0, 25.0])
 def test_homography_maps_corners_to_the_board(tilt_deg):
     spec = make_preset("sweep", n_frames=1)
-    camera = scene_camera(spec)
+    camera = scene_camera_model(spec)
     from functools import partial
 
     from calibration.undistort import undistort_points
@@ -80,7 +68,7 @@ def test_missing_board_is_a_clear_error():
 
 def test_plane_board_scale_measures_like_the_truth(capsys, tmp_path):
     spec = make_preset("sweep", n_frames=4)
-    camera = scene_camera(spec)
+    camera = scene_camera_model(spec)
     write_scene(spec, tmp_path / "scene")
     cv2.imwrite(str(tmp_path / "board.png"), board_image(spec, camera))
     camera.save_yaml(tmp_path / "camera.yaml")

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from metrology.synth.errors import SynthError
 
-__all__ = ["DISTORTION_LENGTHS", "PinholeCamera"]
+__all__ = ["DISTORTION_LENGTHS", "PinholeCamera", "scene_camera_model"]
 
 #: Accepted lengths of an OpenCV distortion vector (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4
 #: [tx ty]]]]); 0 means no distortion.
@@ -152,3 +152,35 @@ class PinholeCamera:
             f"cannot invert the lens distortion {self.dist_coeffs} at pixels {target.tolist()}; "
             "the distortion is not monotonic there (use milder coefficients)"
         )
+
+
+def scene_camera_model(spec):
+    """The scene's true camera as a :class:`calibration.model.CameraModel`.
+
+    Parameters
+    ----------
+    spec : SceneSpec
+        The scene; its camera has 5 (or fewer, padded with zeros) or 8 OpenCV
+        distortion coefficients.
+
+    Returns
+    -------
+    calibration.model.CameraModel
+        With ``backend='synthetic'``: what a perfect calibration would give.
+    """
+    from calibration.model import CameraModel
+
+    coefficients = np.asarray(spec.dist_coeffs, dtype=np.float64)
+    n = 8 if coefficients.size > 5 else 5
+    distortion = np.zeros(n)
+    distortion[: coefficients.size] = coefficients
+    return CameraModel(
+        image_width=spec.image_width_px,
+        image_height=spec.image_height_px,
+        camera_matrix=np.array(
+            [[spec.fx_px, 0.0, spec.cx_px], [0.0, spec.fy_px, spec.cy_px], [0.0, 0.0, 1.0]]
+        ),
+        distortion_coefficients=distortion,
+        lens_model="opencv8" if n == 8 else "opencv5",
+        backend="synthetic",
+    )
