@@ -712,6 +712,7 @@ def measure_full_frame(
 
 
 def _gamma_deg(tip0: np.ndarray, tip: np.ndarray) -> float:
+    """The unsigned angle at C (the origin) between C->T(0) and C->T, degrees."""
     cross = tip0[0] * tip[1] - tip0[1] * tip[0]
     return math.degrees(math.atan2(abs(cross), float(tip0 @ tip)))
 
@@ -753,10 +754,7 @@ def _chord_angle(
     an offset that moves both tips together.
     """
 
-    def gamma(a: np.ndarray, b: np.ndarray) -> float:
-        cross = a[0] * b[1] - a[1] * b[0]
-        return math.degrees(math.atan2(abs(cross), float(a @ b)))
-
+    gamma = _gamma_deg
     value = gamma(tip0, tip)
     step = 1e-6
     gradient = np.zeros(4)
@@ -847,7 +845,6 @@ def _shape_quantities(
     displacement = tip - tip0
     axis = np.array([math.sin(phi0), math.cos(phi0)])
     axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
-    cross = tip0[0] * tip[1] - tip0[1] * tip[0]
     length = shape.length_mm + length_offset
     mean_k = shape.theta_tip_rad / length
     return {
@@ -857,7 +854,7 @@ def _shape_quantities(
         "deflection_mm": float(displacement @ axis_normal),
         "axial_mm": float(displacement @ axis),
         "theta_tip_deg": math.degrees(shape.theta_tip_rad),
-        "chord_angle_deg": math.degrees(math.atan2(abs(cross), float(tip0 @ tip))),
+        "chord_angle_deg": _gamma_deg(tip0, tip),
         "arc_length_mm": length,
         "mean_curvature_per_mm": mean_k,
         "max_curvature_per_mm": shape.max_curvature_per_mm,

@@ -55,12 +55,7 @@ class CsvRowWriter:
 
     def write(self, row: Mapping[str, Any]) -> None:
         """Write one row and flush it."""
-        unknown = set(row) - set(self.columns)
-        if unknown:
-            raise KeyError(f"row has columns not in the header: {sorted(unknown)}")
-        self._writer.writerow([format_cell(row.get(name)) for name in self.columns])
-        self._file.flush()
-        self.rows_written += 1
+        self.write_many([row])
 
     def write_many(self, rows: Sequence[Mapping[str, Any]]) -> None:
         """Write several rows, then flush once."""
