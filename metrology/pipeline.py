@@ -240,10 +240,17 @@ def measure_reference(source: FrameSource, settings: MeasureSettings) -> Referen
 
 @dataclass(frozen=True)
 class MeasuredFrame:
-    """One measured frame: the CSV row and, in ``full`` mode, its shape."""
+    """One measured frame: the CSV row, the image and, in ``full`` mode, its shape.
+
+    ``image`` is the frame as read (cropped, before paper mode's undistortion),
+    the image that full mode's pixel coordinates refer to; kept so that an
+    observer (an overlay writer, say) can draw on it in the same pass. It is
+    None for an unreadable frame.
+    """
 
     row: dict[str, Any]
     full: FullResult | None = None
+    image: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def status(self) -> str:
@@ -341,7 +348,7 @@ def measure_frames(
                 row["full_status"] = full_result.status
         row["status"] = next((status for status in statuses if status != "ok"), "ok")
         row["message"] = "; ".join(messages)
-        yield MeasuredFrame(row, full_result)
+        yield MeasuredFrame(row, full_result, frame.image)
 
 
 @dataclass(frozen=True)
