@@ -215,104 +215,18 @@ def _register_measure(subparsers) -> None:
     parser.set_defaults(func=_run_measure)
 
 
-def _open_source(args: argparse.Namespace, *, crop: bool = True):
-    from metrology.frames import open_frames, parse_roi
+def _measure_options(args: argparse.Namespace):
+    from metrology.options import MeasureOptions
 
-    roi = parse_roi(args.roi) if args.roi and crop else None
-    return open_frames(
-        args.source, start=args.start, stop=args.stop, step=args.step, roi=roi, fps=args.fps
-    )
-
-
-def _parse_point(text: str, option: str) -> tuple[float, float]:
-    from metrology.errors import MetrologyError
-
-    try:
-        u, v = (float(part) for part in text.split(","))
-    except ValueError:
-        raise MetrologyError(f"{option} {text!r}: expected two numbers U,V in pixels") from None
-    return u, v
-
-
-def _plane_mapping(image_path: Path, board: str, camera):
-    import cv2
-
-    from metrology.errors import MetrologyError
-    from metrology.plane import plane_from_board_image
-
-    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise MetrologyError(f"--plane-board {image_path}: not a readable image")
-    undistort = None
-    if camera is not None:
-        from functools import partial
-
-        from calibration.undistort import undistort_points
-
-        undistort = partial(undistort_points, camera)
-    return plane_from_board_image(image, board, undistort=undistort, source=str(image_path))
+    names = {field.name for field in dataclasses.fields(MeasureOptions)}
+    return MeasureOptions(**{name: getattr(args, name) for name in names})
 
 
 def _run_measure(args: argparse.Namespace) -> int:
-    from metrology.frames import parse_roi
-    from metrology.full import FullParameters
-    from metrology.paper import PaperParameters
-    from metrology.pipeline import MeasureSettings, run_measurement
+    from metrology.options import prepare_measurement
+    from metrology.pipeline import run_measurement
 
-    try:
-        parameters = PaperParameters(
-            threshold=120.0 if args.threshold is None else args.threshold,
-            blur_kernel_px=args.blur,
-            circle_diameter_mm=args.circle_diameter_mm,
-        )
-    except ValueError as error:
-        return _error(str(error))
-    roi = parse_roi(args.roi) if args.roi else None
-    camera = None
-    if args.camera is not None:
-        from calibration.model import load_camera_model
-
-        camera = load_camera_model(args.camera)
-    # Paper mode undistorts whole frames, so the crop must follow the undistortion;
-    # full mode undistorts points, shifted back by the crop's origin.
-    crop_in_source = camera is None or args.mode == "full"
-    offset = (roi.x, roi.y) if roi is not None and crop_in_source else (0, 0)
-    full = FullParameters(
-        threshold=args.threshold,
-        circle_diameter_mm=args.circle_diameter_mm,
-        circle_tolerance_mm=args.circle_tolerance_mm,
-        circle_offset_mm=args.circle_offset_mm,
-        camera_distance_mm=args.camera_distance_mm,
-        u_circle_offset_mm=args.u_circle_offset_mm,
-        u_camera_distance_mm=args.u_camera_distance_mm,
-        scale_px_per_mm=args.scale_px_per_mm,
-        u_scale_px_per_mm=args.u_scale_px_per_mm,
-        clamp_px=None if args.clamp is None else _parse_point(args.clamp, "--clamp"),
-        blur_sigma_px=args.blur_sigma_px,
-        crop_origin_px=offset,
-    )
-    if (args.plane_board is None) != (args.board is None):
-        return _error("--plane-board IMAGE and --board SPEC go together")
-    plane = None
-    if args.plane_board is not None:
-        plane = _plane_mapping(args.plane_board, args.board, camera)
-    full = dataclasses.replace(full, plane=plane)
-    preprocess = None
-    if camera is not None and args.mode != "full":
-        from metrology.undistortion import FrameUndistorter
-
-        preprocess = FrameUndistorter(camera, roi=roi, model_path=args.camera)
-    source = _open_source(args, crop=crop_in_source)
-    settings = MeasureSettings(
-        mode=args.mode,
-        paper=parameters,
-        full=full,
-        camera=camera,
-        reference_index=args.reference,
-        preprocess=preprocess,
-        monte_carlo=args.monte_carlo,
-        seed=args.seed,
-    )
+    source, settings = prepare_measurement(_measure_options(args))
     with _progress_bar(len(source) or None, "measure") as bar:
         summary = run_measurement(
             source,
