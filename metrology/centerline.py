@@ -24,9 +24,11 @@ and the scatter of the refined points across it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
+import cv2
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.sparse import csgraph
 
 from metrology.errors import MetrologyError
@@ -152,8 +154,18 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     """
     from skimage.morphology import skeletonize
 
-    skeleton = skeletonize(mask)
-    graph, coordinates = _pixel_graph(skeleton)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        raise CenterlineError(
+            "the strip's skeleton has 0 pixel(s): the mask is empty at this threshold"
+        )
+    cols = np.flatnonzero(mask.any(axis=0))
+    # Thinning is local: the mask's bounding box, one pixel of background around it,
+    # gives the whole image's skeleton.
+    v0, u0 = max(int(rows[0]) - 1, 0), max(int(cols[0]) - 1, 0)
+    box = mask[v0 : int(rows[-1]) + 2, u0 : int(cols[-1]) + 2]
+    graph, coordinates = _pixel_graph(skeletonize(box))
+    coordinates += np.array([u0, v0], dtype=float)
     if coordinates.shape[0] < 3:
         raise CenterlineError(
             f"the strip's skeleton has {coordinates.shape[0]} pixel(s); the strip is too "
@@ -185,15 +197,38 @@ def _resample(points: np.ndarray, spacing_px: float) -> np.ndarray:
     return np.column_stack([np.interp(grid, s, points[:, 0]), np.interp(grid, s, points[:, 1])])
 
 
-def _smooth(points: np.ndarray, window: int) -> np.ndarray:
-    """Savitzky-Golay smoothing (quadratic) along the curve, window clipped to its length."""
-    from scipy.signal import savgol_filter
+@lru_cache(maxsize=64)
+def _savgol_operators(window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadratic Savitzky-Golay smoothing over ``window`` points as two linear maps:
+    the interior weights ``(window,)`` and the edge map ``(window // 2, window)``
+    that evaluates the quadratic fitted to the first ``window`` points at the first
+    ``window // 2`` of them (``scipy.signal.savgol_filter``'s ``mode="interp"``)."""
+    half = window // 2
+    centred = np.vander(np.arange(-half, half + 1, dtype=float), 3, increasing=True)
+    weights = np.linalg.pinv(centred)[0]
+    positions = np.vander(np.arange(window, dtype=float), 3, increasing=True)
+    edge = positions[:half] @ np.linalg.pinv(positions)
+    return weights, edge
 
+
+def _smooth(points: np.ndarray, window: int) -> np.ndarray:
+    """Savitzky-Golay smoothing (quadratic) along the curve, window clipped to its length.
+
+    The same filter as ``scipy.signal.savgol_filter(points, window, 2, axis=0,
+    mode="interp")``, with its weights computed once per window length.
+    """
     n = points.shape[0]
     window = min(window, n if n % 2 else n - 1)
     if window < 5:
         return points.copy()
-    return savgol_filter(points, window, 2, axis=0, mode="interp")
+    weights, edge = _savgol_operators(window)
+    half = window // 2
+    windows = np.lib.stride_tricks.sliding_window_view(points, window, axis=0)
+    smooth = np.empty_like(points, dtype=float)
+    smooth[half : n - half] = windows @ weights
+    smooth[:half] = edge @ points[:window]
+    smooth[n - half :] = (edge @ points[::-1][:window])[::-1]
+    return smooth
 
 
 def _tangents(points: np.ndarray) -> np.ndarray:
@@ -204,10 +239,22 @@ def _tangents(points: np.ndarray) -> np.ndarray:
 
 
 def _sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear grey levels at sub-pixel ``(u, v)``; the nearest edge value outside."""
-    return ndimage.map_coordinates(grey, [v.ravel(), u.ravel()], order=1, mode="nearest").reshape(
-        u.shape
-    )
+    """Bilinear grey levels at sub-pixel ``(u, v)``; the nearest edge value outside.
+
+    The same values as ``scipy.ndimage.map_coordinates(grey, [v, u], order=1,
+    mode="nearest")``: a point outside is moved to the nearest edge.
+    """
+    height, width = grey.shape[:2]
+    u = np.clip(u, 0.0, width - 1.0)
+    v = np.clip(v, 0.0, height - 1.0)
+    u0 = np.minimum(np.floor(u).astype(np.intp), max(width - 2, 0))
+    v0 = np.minimum(np.floor(v).astype(np.intp), max(height - 2, 0))
+    fu, fv = u - u0, v - v0
+    u1 = np.minimum(u0 + 1, width - 1)
+    v1 = np.minimum(v0 + 1, height - 1)
+    top = grey[v0, u0] * (1.0 - fu) + grey[v0, u1] * fu
+    bottom = grey[v1, u0] * (1.0 - fu) + grey[v1, u1] * fu
+    return top * (1.0 - fv) + bottom * fv
 
 
 def _darkness_profiles(
@@ -279,8 +326,11 @@ def _profile_centres(
 def _background_level(grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> float:
     """Median grey level in a band just outside the strip."""
     grow = max(int(np.ceil(thickness_px)) + 3, 4)
-    outer = ndimage.binary_dilation(mask, iterations=grow)
-    inner = ndimage.binary_dilation(mask, iterations=max(grow // 2, 2))
+    # Iterated 3x3 cross dilations (a diamond), as scipy.ndimage.binary_dilation's.
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    mask8 = mask.astype(np.uint8)
+    outer = cv2.dilate(mask8, cross, iterations=grow).astype(bool)
+    inner = cv2.dilate(mask8, cross, iterations=max(grow // 2, 2)).astype(bool)
     band = outer & ~inner
     if not band.any():
         return float(np.percentile(grey, 90))

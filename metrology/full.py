@@ -31,7 +31,7 @@ from metrology.plane import PlaneMapping
 from metrology.quantities import SHAPE_QUANTITIES
 from metrology.scale import CircleDetection, Scale, find_reference_circle, scale_from_circle
 from metrology.scale import scale_from_value as _scale_from_value
-from metrology.segmentation import auto_threshold, find_clamp, segment_strip
+from metrology.segmentation import StripMask, auto_threshold, find_clamp, segment_strip
 from metrology.shape import ShapeFit, fit_shape
 
 __all__ = [
@@ -227,6 +227,8 @@ class FullResult:
         The measured centerline in the frame's pixels.
     strip_mask : (H, W) ndarray of bool or None
         The strip's pixels, to follow into the next frame.
+    strip_window : Window or None
+        Their bounding box, where the next frame's search starts.
     """
 
     status: str
@@ -240,6 +242,7 @@ class FullResult:
     n_fragments: int = 0
     body_mm: np.ndarray | None = field(default=None, repr=False)
     strip_mask: np.ndarray | None = field(default=None, repr=False)
+    strip_window: Window | None = field(default=None, repr=False)
     tip_draws_mm: np.ndarray | None = field(default=None, repr=False)
     tip_raw_mm: np.ndarray | None = field(default=None, repr=False)
     u_tip_along_mm: float = 0.0
@@ -254,13 +257,22 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
-def _circle_disc(shape: tuple[int, ...], circle: CircleDetection, margin_px: float) -> np.ndarray:
-    """Boolean mask of the circle's ellipse grown by ``margin_px``."""
+def _circle_disc(
+    shape: tuple[int, ...],
+    circle: CircleDetection,
+    margin_px: float,
+    origin: tuple[int, int] = (0, 0),
+) -> np.ndarray:
+    """Boolean mask of the circle's ellipse grown by ``margin_px``, in an image of
+    ``shape`` whose top-left pixel is the frame's pixel ``origin``."""
     disc = np.zeros(shape[:2], np.uint8)
     a, b = circle.semi_axes_px
     cv2.ellipse(
         disc,
-        (round(circle.centre_px[0] * 16), round(circle.centre_px[1] * 16)),
+        (
+            round(circle.centre_px[0] * 16) - 16 * origin[0],
+            round(circle.centre_px[1] * 16) - 16 * origin[1],
+        ),
         (round((a + margin_px) * 16), round((b + margin_px) * 16)),
         circle.angle_deg,
         0,
@@ -271,6 +283,9 @@ def _circle_disc(shape: tuple[int, ...], circle: CircleDetection, margin_px: flo
     )
     return disc.astype(bool)
 
+
+#: Largest gap across which a fragment continues the strip, px (``segment_strip``).
+SEGMENT_MAX_GAP_PX = 6.0
 
 #: Margin around the circle's fitted rim taken out of the dark mask, px.
 CIRCLE_MARGIN_PX = 4.0
@@ -284,13 +299,108 @@ def _dark_mask(grey: np.ndarray, threshold: float, circle: CircleDetection | Non
     return dark
 
 
-def _touches_circle(mask: np.ndarray, circle: CircleDetection | None) -> bool:
-    """Whether the strip reaches the band just outside the removed disc."""
+def _touches_circle(
+    mask: np.ndarray, circle: CircleDetection | None, origin: tuple[int, int] = (0, 0)
+) -> bool:
+    """Whether the strip reaches the band just outside the removed disc.
+
+    ``mask`` may be a window of the frame whose top-left pixel is ``origin``.
+    """
     if circle is None:
         return False
-    ring = _circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX + 2.0)
-    ring &= ~_circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX)
+    ring = _circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX + 2.0, origin)
+    ring &= ~_circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX, origin)
     return bool((mask & ring).any())
+
+
+@dataclass(frozen=True)
+class Window:
+    """A rectangle of a frame: rows ``v0:v1``, columns ``u0:u1``."""
+
+    v0: int
+    v1: int
+    u0: int
+    u1: int
+
+    @classmethod
+    def whole(cls, shape: tuple[int, ...]) -> Window:
+        return cls(0, int(shape[0]), 0, int(shape[1]))
+
+    @classmethod
+    def around(cls, mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> Window | None:
+        """The bounding box of ``mask``'s pixels (None when it has none)."""
+        rows = np.flatnonzero(mask.any(axis=1))
+        if rows.size == 0:
+            return None
+        cols = np.flatnonzero(mask.any(axis=0))
+        u, v = origin
+        v0, v1 = v + int(rows[0]), v + int(rows[-1]) + 1
+        return cls(v0, v1, u + int(cols[0]), u + int(cols[-1]) + 1)
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        """``(u, v)`` of the window's top-left pixel in the frame."""
+        return (self.u0, self.v0)
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return (slice(self.v0, self.v1), slice(self.u0, self.u1))
+
+    def grown(self, margin_px: int, shape: tuple[int, ...]) -> Window:
+        """Grown by ``margin_px`` on every side, clipped to a frame of ``shape``."""
+        return Window(
+            max(self.v0 - margin_px, 0),
+            min(self.v1 + margin_px, int(shape[0])),
+            max(self.u0 - margin_px, 0),
+            min(self.u1 + margin_px, int(shape[1])),
+        )
+
+    def union(self, other: Window) -> Window:
+        return Window(
+            min(self.v0, other.v0),
+            max(self.v1, other.v1),
+            min(self.u0, other.u0),
+            max(self.u1, other.u1),
+        )
+
+    def is_whole(self, shape: tuple[int, ...]) -> bool:
+        return self == Window.whole(shape)
+
+
+#: Blur radius of :func:`_dark_mask` (sigma 0.8: a 7-tap kernel) plus one, px.
+_DARK_BLUR_PAD_PX = 4
+
+
+def _dark_in_window(
+    grey: np.ndarray, threshold: float, circle: CircleDetection | None, window: Window
+) -> np.ndarray:
+    """:func:`_dark_mask` of the frame, computed in ``window`` only.
+
+    The blur runs on the window grown by its kernel's radius, so the result equals
+    the whole frame's dark mask cut to the window, pixel for pixel.
+    """
+    padded = window.grown(_DARK_BLUR_PAD_PX, grey.shape)
+    blurred = cv2.GaussianBlur(grey[padded.slices], (0, 0), 0.8)
+    top, left = window.v0 - padded.v0, window.u0 - padded.u0
+    dark = blurred[top : top + window.v1 - window.v0, left : left + window.u1 - window.u0]
+    dark = dark < threshold
+    if circle is not None:
+        dark &= ~_circle_disc(dark.shape, circle, CIRCLE_MARGIN_PX, window.origin)
+    return dark
+
+
+def _reaches_inner_edge(
+    mask: np.ndarray, window: Window, shape: tuple[int, ...], distance_px: int
+) -> bool:
+    """Whether ``mask`` (in ``window``) comes within ``distance_px`` of a window edge
+    that is not the frame's own edge: beyond it the strip may go on."""
+    d = distance_px
+    return bool(
+        (window.v0 > 0 and mask[:d].any())
+        or (window.v1 < shape[0] and mask[-d:].any())
+        or (window.u0 > 0 and mask[:, :d].any())
+        or (window.u1 < shape[1] and mask[:, -d:].any())
+    )
 
 
 def _refine_clamp(
@@ -506,6 +616,79 @@ def full_reference(
     )
 
 
+#: Growth of the previous frame's strip box where the next frame's strip is looked
+#: for, as a fraction of the frame's larger side (how far a strip may move between
+#: two measured frames before the whole frame is searched).
+SEARCH_MARGIN_FRACTION = 0.05
+#: Margin around the strip's box given to the centerline (its sub-pixel profiles and
+#: the march past the tip), px, plus this many strip thicknesses.
+CENTERLINE_MARGIN_PX = 32
+CENTERLINE_MARGIN_THICKNESSES = 4.0
+
+
+def _segment_in_window(
+    grey: np.ndarray,
+    reference: FullReference,
+    clamp_px: tuple[float, float],
+    previous_mask: np.ndarray | None,
+    previous_window: Window | None,
+) -> tuple[StripMask, Window]:
+    """:func:`segment_strip` of the whole frame, computed near the previous strip.
+
+    Returns the strip (its mask in the search window) and that window. Segmentation
+    only looks at pixels connected to the clamp or within the join distance of the
+    strip, so a strip that stays clear of the window's inner edges is exactly the
+    whole frame's strip.
+    """
+    shape = grey.shape[:2]
+    whole = Window.whole(shape)
+    if previous_window is None and previous_mask is not None:
+        previous_window = Window.around(previous_mask)
+    search = whole
+    if previous_window is not None:
+        margin = int(np.ceil(SEARCH_MARGIN_FRACTION * max(shape)))
+        u, v = int(np.floor(clamp_px[0])), int(np.floor(max(clamp_px[1], 0.0)))
+        at_clamp = Window(v, v + 1, u, u + 1)
+        search = previous_window.union(at_clamp).grown(margin, shape)
+    reach = int(np.ceil(SEGMENT_MAX_GAP_PX)) + 2
+    while True:
+        dark = _dark_in_window(grey, reference.threshold, reference.circle, search)
+        origin = np.array(search.origin, dtype=float)
+        strip = segment_strip(
+            dark,
+            clamp_px=(clamp_px[0] - origin[0], clamp_px[1] - origin[1]),
+            max_gap_px=SEGMENT_MAX_GAP_PX,
+            previous_mask=None if previous_mask is None else previous_mask[search.slices],
+        )
+        if search == whole or not _reaches_inner_edge(strip.mask, search, shape, reach):
+            return strip, search
+        search = whole
+
+
+def _centerline_in_window(
+    grey: np.ndarray,
+    strip_mask: np.ndarray,
+    strip_window: Window,
+    clamp_px: tuple[float, float],
+    blur_sigma_px: float,
+) -> CenterlinePx:
+    """:func:`extract_centerline` of the whole frame, computed around the strip."""
+    extent = max(strip_window.v1 - strip_window.v0, strip_window.u1 - strip_window.u0, 1)
+    thickness = float(strip_mask[strip_window.slices].sum()) / extent
+    margin = int(np.ceil(CENTERLINE_MARGIN_PX + CENTERLINE_MARGIN_THICKNESSES * thickness))
+    margin += int(np.ceil(6.0 * blur_sigma_px))
+    window = strip_window.grown(margin, grey.shape)
+    u0, v0 = window.origin
+    line = extract_centerline(
+        grey[window.slices],
+        strip_mask[window.slices],
+        clamp_px=(clamp_px[0] - u0, clamp_px[1] - v0),
+        blur_sigma_px=blur_sigma_px,
+    )
+    shift = np.array([u0, v0], dtype=float)
+    return replace(line, points_px=line.points_px + shift, tip_px=line.tip_px + shift)
+
+
 def _missing(status: str, message: str) -> FullResult:
     values = {}
     for name in FULL_QUANTITIES:
@@ -520,6 +703,7 @@ def measure_full_frame(
     *,
     parameters: FullParameters,
     previous_mask: np.ndarray | None = None,
+    previous_window: Window | None = None,
 ) -> FullResult:
     """Measure one frame in ``full`` mode; never raises for a bad frame.
 
@@ -535,19 +719,23 @@ def measure_full_frame(
     previous_mask : (H, W) ndarray of bool, optional
         The strip's mask in the previous frame measured, followed where the
         segmentation alone is ambiguous (``FullResult.strip_mask``).
+    previous_window : Window, optional
+        Its bounding box (``FullResult.strip_window``). The strip is first looked
+        for in this box grown by :data:`SEARCH_MARGIN_FRACTION` of the frame, and
+        in the whole frame only when it reaches that window's edge: the result is
+        the whole frame's, at the cost of the window.
 
     Returns
     -------
     FullResult
     """
     grey = _grey(image)
-    dark = _dark_mask(grey, reference.threshold, reference.circle)
     coarse = (float(reference.clamp_px[0]), float(reference.clamp_px[1]))
     try:
-        strip = segment_strip(dark, clamp_px=coarse, previous_mask=previous_mask)
+        strip, search = _segment_in_window(grey, reference, coarse, previous_mask, previous_window)
     except MetrologyError as error:
         return _missing("no_strip", str(error))
-    if _touches_circle(strip.mask, reference.circle):
+    if _touches_circle(strip.mask, reference.circle, search.origin):
         return _missing(
             "strip_touches_circle",
             "the strip touches the reference circle: where they meet, the strip cannot be "
@@ -559,9 +747,12 @@ def measure_full_frame(
             "the strip's mask encloses background (it touches itself or the threshold "
             "merged it with something): its centerline would be a loop",
         )
+    strip_window = Window.around(strip.mask, search.origin)
+    strip_mask = np.zeros(grey.shape[:2], dtype=bool)
+    strip_mask[search.slices] = strip.mask
     try:
-        centerline = extract_centerline(
-            grey, strip.mask, clamp_px=coarse, blur_sigma_px=parameters.blur_sigma_px
+        centerline = _centerline_in_window(
+            grey, strip_mask, strip_window, coarse, parameters.blur_sigma_px
         )
     except CenterlineError as error:
         return _missing("centerline_failed", str(error))
@@ -701,7 +892,8 @@ def measure_full_frame(
         tip_cov_mm2=tip_cov,
         tip_tangent=tangent,
         body_mm=body,
-        strip_mask=strip.mask,
+        strip_mask=strip_mask,
+        strip_window=strip_window,
         tip_raw_mm=tip_raw_mm,
         tip_draws_mm=None if calibration is None else calibration["tips"],
         u_tip_along_mm=u_along_mm,

@@ -278,6 +278,7 @@ def measure_frames(
     path = TipPath()
     rng = np.random.default_rng(settings.seed)
     previous_mask = None  # the strip in the last frame measured, followed frame to frame
+    previous_window = None  # its bounding box, where the next frame's search starts
     reference_scale = references.full.scale if references.full is not None else None
     for frame in source:
         row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
@@ -311,9 +312,11 @@ def measure_frames(
                 references.full,
                 parameters=settings.full,
                 previous_mask=previous_mask,
+                previous_window=previous_window,
             )
             if full_result.strip_mask is not None:
                 previous_mask = full_result.strip_mask
+                previous_window = full_result.strip_window
             values = dict(full_result.values)
             if full_result.tip_mm is not None:
                 length, u_length = path.advance(

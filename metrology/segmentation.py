@@ -122,6 +122,17 @@ def find_clamp(dark: np.ndarray, *, min_run_px: int = 2) -> tuple[float, float]:
     return (float(starts[best] + stops[best] - 1) / 2.0, -0.5)
 
 
+def _others_near(stats: np.ndarray, label: int, distance_px: float) -> bool:
+    """Whether any other component's bounding box comes within ``distance_px`` of
+    the bounding box of component ``label`` (stats of connectedComponentsWithStats)."""
+    x, y, w, h = (stats[:, k].astype(float) for k in range(4))
+    gap_u = np.maximum(np.maximum(x[label] - (x + w - 1), x - (x[label] + w[label] - 1)), 0)
+    gap_v = np.maximum(np.maximum(y[label] - (y + h - 1), y - (y[label] + h[label] - 1)), 0)
+    near = np.hypot(gap_u, gap_v) <= distance_px
+    near[[0, label]] = False  # the background and the component itself
+    return bool(near.any())
+
+
 def _component_at(labels: np.ndarray, point: tuple[float, float], radius_px: float) -> int:
     """Label of the dark component nearest to ``point`` within ``radius_px`` (0: none)."""
     u, v = point
@@ -210,8 +221,12 @@ def segment_strip(
     mask = labels == first
     # Join fragments that continue the strip beyond small gaps, nearest first; a speck
     # in the gap does not stop the search for the fragment beyond it.
-    end = _far_end(mask, clamp_px)
-    while True:
+    end = (
+        _far_end(mask, clamp_px)
+        if _others_near(stats, first, max_gap_px + 1.0)
+        else None  # nothing within reach of the strip: nothing to join
+    )
+    while end is not None:
         candidate = _component_at(
             np.where(np.isin(labels, list(chosen | passed)), 0, labels),
             tuple(end),
@@ -249,8 +264,7 @@ def segment_strip(
         end = _far_end(fragment, (float(end[0]), float(end[1])))
     height, width = mask.shape
     touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
-    filled = _fill_holes(mask)
-    has_hole = bool((filled & ~mask).sum() > 0)
+    has_hole = _has_hole(mask)
     return StripMask(
         mask=mask,
         n_fragments=len(chosen),
@@ -318,7 +332,17 @@ def _continuations(
     return rivals
 
 
-def _fill_holes(mask: np.ndarray) -> np.ndarray:
-    from scipy import ndimage
-
-    return ndimage.binary_fill_holes(mask)
+def _has_hole(mask: np.ndarray) -> bool:
+    """Whether ``mask`` encloses background: pixels of the background not connected
+    (4-connected, as ``scipy.ndimage.binary_fill_holes``) to the image's border."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return False
+    cols = np.flatnonzero(mask.any(axis=0))
+    # The mask's bounding box with one pixel of background around it: background
+    # outside the box reaches the border anyway.
+    box = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+    background = np.pad(~box, 1, constant_values=True).astype(np.uint8)
+    reached = np.zeros((background.shape[0] + 2, background.shape[1] + 2), np.uint8)
+    cv2.floodFill(background, reached, (0, 0), 2, flags=4)
+    return bool(np.any(background == 1))

@@ -12,6 +12,7 @@ from calibration.model import CameraModel
 from metrology.full import (
     MONTE_CARLO_QUANTITIES,
     FullParameters,
+    Window,
     full_reference,
     measure_full_frame,
     monte_carlo_uncertainties,
@@ -207,3 +208,29 @@ def test_a_crop_with_a_camera_model_measures_the_same(pinhole_scene):
         for name, tolerance in tolerances.items():
             assert b.values[name] == pytest.approx(a.values[name], abs=tolerance), name
         assert b.centerline.tip_px[0] == pytest.approx(a.centerline.tip_px[0] - x0, abs=1e-3)
+
+
+@pytest.mark.parametrize("frame", [2, 4, 6])
+def test_search_near_the_previous_strip_measures_as_the_whole_frame(pinhole_scene, frame):
+    # Looking for the strip only near where it was (the speed-up of a time series)
+    # must give the whole frame's numbers: from the next frame's window (a small
+    # move), and from a window far off (the strip has moved out: the whole frame
+    # is searched again).
+    _, frames, parameters, reference = pinhole_scene
+    image = frames[frame][0]
+    whole = measure_full_frame(image, reference, parameters=parameters)
+    previous = measure_full_frame(frames[frame - 1][0], reference, parameters=parameters)
+    far_off = Window(0, 40, 0, 40)
+    for window in (previous.strip_window, far_off):
+        near = measure_full_frame(
+            image,
+            reference,
+            parameters=parameters,
+            previous_mask=previous.strip_mask,
+            previous_window=window,
+        )
+        assert near.status == whole.status == "ok"
+        assert np.array_equal(near.strip_mask, whole.strip_mask)
+        for name, value in whole.values.items():
+            # Only the floating-point rounding of shifted coordinates differs.
+            assert near.values[name] == pytest.approx(value, rel=1e-9, abs=1e-9, nan_ok=True), name

@@ -6,6 +6,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from metrology.errors import MetrologyError
 from metrology.segmentation import (
@@ -360,3 +363,14 @@ def test_far_end_follows_a_curled_strip() -> None:
     mask[10:60, 40:44] = True
     u, v = _far_end(mask, (12.0, -0.5))
     assert v == 10 and 40 <= u <= 43
+
+
+@given(arrays(np.bool_, st.tuples(st.integers(3, 30), st.integers(3, 30)), elements=st.booleans()))
+@settings(max_examples=200, deadline=None)
+def test_hole_test_agrees_with_filling_the_holes(mask):
+    from scipy import ndimage
+
+    from metrology.segmentation import _has_hole
+
+    filled = ndimage.binary_fill_holes(mask)
+    assert _has_hole(mask) == bool((filled & ~mask).any())
