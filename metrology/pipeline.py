@@ -437,33 +437,26 @@ CENTERLINE_COLUMNS = ("frame", "s_mm", "x_mm", "y_mm", "phi_deg", "kappa_per_mm"
 _CENTERLINE_SAMPLES = 101
 
 
-def _shape_rows(frame: int, shape, reference: FullReference, n_curvature: int):
+def _shape_rows(
+    frame: int, shape, reference: FullReference, n_curvature: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The frame's ``curvature.csv`` and ``centerlines.csv`` blocks, column-wise."""
     s, kappa = shape.resample(n_curvature)
-    curvature = [
-        {
-            "frame": frame,
-            "s_mm": float(si),
-            "s_fraction": float(si / shape.length_mm),
-            "kappa_per_mm": float(ki),
-        }
-        for si, ki in zip(s, kappa, strict=True)
-    ]
+    curvature = {
+        "frame": frame,
+        "s_mm": np.asarray(s, float),
+        "s_fraction": np.asarray(s, float) / shape.length_mm,
+        "kappa_per_mm": np.asarray(kappa, float),
+    }
     grid = np.linspace(0.0, shape.length_mm, _CENTERLINE_SAMPLES)
-    x = np.interp(grid, shape.s_mm, shape.x_mm)
-    y = np.interp(grid, shape.s_mm, shape.y_mm)
-    phi = np.degrees(np.interp(grid, shape.s_mm, shape.phi_rad) - reference.phi0_rad)
-    k = np.interp(grid, shape.s_mm, shape.kappa_per_mm)
-    centerline = [
-        {
-            "frame": frame,
-            "s_mm": float(a),
-            "x_mm": float(b),
-            "y_mm": float(c),
-            "phi_deg": float(d),
-            "kappa_per_mm": float(e),
-        }
-        for a, b, c, d, e in zip(grid, x, y, phi, k, strict=True)
-    ]
+    centerline = {
+        "frame": frame,
+        "s_mm": grid,
+        "x_mm": np.interp(grid, shape.s_mm, shape.x_mm),
+        "y_mm": np.interp(grid, shape.s_mm, shape.y_mm),
+        "phi_deg": np.degrees(np.interp(grid, shape.s_mm, shape.phi_rad) - reference.phi0_rad),
+        "kappa_per_mm": np.interp(grid, shape.s_mm, shape.kappa_per_mm),
+    }
     return curvature, centerline
 
 
@@ -563,8 +556,8 @@ def run_measurement(
                     references.full,
                     settings.full.curvature_samples,
                 )
-                curvature.write_many(curvature_rows)
-                centerlines.write_many(centerline_rows)
+                curvature.write_columns(curvature_rows)
+                centerlines.write_columns(centerline_rows)
             counts[measured.status] += 1
             if progress is not None:
                 progress(measured)

@@ -67,6 +67,27 @@ class CsvRowWriter:
         self._file.flush()
         self.rows_written += len(rows)
 
+    def write_columns(self, columns: Mapping[str, Any]) -> None:
+        """Write a block of rows given column-wise, then flush once.
+
+        Each value is a 1-D array (one cell per row) or a scalar repeated on every
+        row; cells are formatted as by :func:`format_cell`.
+        """
+        unknown = set(columns) - set(self.columns)
+        if unknown:
+            raise KeyError(f"block has columns not in the header: {sorted(unknown)}")
+        n_rows = max((np.size(v) for v in columns.values() if np.ndim(v) == 1), default=1)
+        cells = []
+        for name in self.columns:
+            value = columns.get(name)
+            if np.ndim(value) == 1:
+                cells.append([format_cell(x) for x in np.asarray(value).tolist()])
+            else:
+                cells.append([format_cell(value)] * n_rows)
+        self._writer.writerows(zip(*cells, strict=True))
+        self._file.flush()
+        self.rows_written += n_rows
+
     def close(self) -> None:
         """Close the file."""
         if not self._file.closed:
