@@ -465,6 +465,24 @@ def _calibration_term(camera: Any | None) -> float:
     return float(camera.rms_reprojection_error_px or 0.0)
 
 
+@dataclass(frozen=True)
+class _FramePoints:
+    """Points of a (cropped) frame in the whole frame's pixels, undistorted with
+    ``camera`` when one is given (a picklable callable, so that references travel
+    to worker processes)."""
+
+    offset: np.ndarray
+    camera: Any = None
+
+    def __call__(self, points_px: np.ndarray) -> np.ndarray:
+        points = np.asarray(points_px, float) + self.offset
+        if self.camera is None:
+            return points
+        from calibration.undistort import undistort_points
+
+        return undistort_points(self.camera, points)
+
+
 def full_reference(
     image: np.ndarray,
     *,
@@ -498,15 +516,10 @@ def full_reference(
     undistort = None
     offset = np.asarray(parameters.crop_origin_px, dtype=float)
     if camera is not None:
-        from calibration.undistort import undistort_points
-
-        def undistort(points_px: np.ndarray) -> np.ndarray:
-            return undistort_points(camera, np.asarray(points_px, float) + offset)
-
+        undistort = _FramePoints(offset, camera)
     elif parameters.plane is not None and np.any(offset != 0):
         # The board image is a whole frame: put cropped points back in its pixels.
-        def undistort(points_px: np.ndarray) -> np.ndarray:
-            return np.asarray(points_px, float) + offset
+        undistort = _FramePoints(offset)
 
     circle = None
     try:

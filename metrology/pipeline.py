@@ -41,11 +41,13 @@ from metrology.results import CsvRowWriter, prepare_output_folder, write_json
 __all__ = [
     "MEASUREMENT_COLUMNS",
     "MODES",
+    "FrameTracker",
     "MeasureSettings",
     "MeasuredFrame",
     "References",
     "RunSummary",
     "columns_for",
+    "measure_frame",
     "measure_frames",
     "run_measurement",
 ]
@@ -257,10 +259,110 @@ class MeasuredFrame:
         return self.row["status"]
 
 
+@dataclass
+class FrameTracker:
+    """What one frame hands to the next when a series is measured in order: the
+    strip's mask and box (full mode follows the strip and searches near it)."""
+
+    previous_mask: np.ndarray | None = None
+    previous_window: Any = None
+
+
+def measure_frame(
+    frame: Frame, references: References, settings: MeasureSettings, tracker: FrameTracker
+) -> MeasuredFrame:
+    """Measure one frame in every active mode; a bad frame is a flagged row.
+
+    ``tracker`` carries the strip from the frame measured before (updated here).
+    The tip path, which needs every earlier tip, is left NaN: :func:`measure_frames`
+    fills it in order.
+    """
+    row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
+    if frame.image is None:
+        row.update(status=UNREADABLE, message=frame.error or "")
+        if settings.mode == "both":
+            row.update(paper_status=UNREADABLE, full_status=UNREADABLE)
+        return MeasuredFrame(row)
+    statuses, messages = [], []
+    full_result = None
+    if settings.uses_paper:
+        result = measure_paper_frame(
+            _image_of(frame, settings), references.paper, parameters=settings.paper
+        )
+        tip_u, tip_v = result.tip_px if result.tip_px is not None else (None, None)
+        row.update(
+            paper_displacement_mm=result.displacement_mm,
+            paper_angle_deg=result.angle_deg,
+            paper_tip_u_px=tip_u,
+            paper_tip_v_px=tip_v,
+        )
+        statuses.append(result.status)
+        if result.message:
+            messages.append(f"paper: {result.message}")
+        if settings.mode == "both":
+            row["paper_status"] = result.status
+    if settings.uses_full:
+        full_result = measure_full_frame(
+            frame.image,
+            references.full,
+            parameters=settings.full,
+            previous_mask=tracker.previous_mask,
+            previous_window=tracker.previous_window,
+        )
+        if full_result.strip_mask is not None:
+            tracker.previous_mask = full_result.strip_mask
+            tracker.previous_window = full_result.strip_window
+        values = dict(full_result.values)
+        if full_result.tip_mm is not None:
+            values["tip_u_px"], values["tip_v_px"] = (
+                float(v) for v in full_result.centerline.tip_px
+            )
+        values["strip_fragments"] = full_result.n_fragments
+        if settings.monte_carlo:
+            # One stream per frame, so that the draws do not depend on which
+            # process measured which frames.
+            rng = np.random.default_rng([settings.seed, frame.index])
+            values.update(
+                monte_carlo_uncertainties(
+                    full_result,
+                    references.full,
+                    parameters=settings.full,
+                    n_samples=settings.monte_carlo,
+                    rng=rng,
+                )
+            )
+        row.update(values)
+        statuses.append(full_result.status)
+        if full_result.message:
+            messages.append(
+                full_result.message if settings.mode == "full" else f"full: {full_result.message}"
+            )
+        if settings.mode == "both":
+            row["full_status"] = full_result.status
+    row["status"] = next((status for status in statuses if status != "ok"), "ok")
+    row["message"] = "; ".join(messages)
+    return MeasuredFrame(row, full_result, frame.image)
+
+
+def _add_tip_path(measured: MeasuredFrame, path: TipPath, references: References) -> None:
+    full = measured.full
+    if full is None or full.tip_mm is None:
+        return
+    length, u_length = path.advance(full.tip_mm, full.tip_cov_mm2, full.tip_draws_mm)
+    scale = references.full.scale
+    rel = scale.u_scale_px_per_mm / scale.scale_px_per_mm
+    measured.row["tip_path_mm"] = length
+    measured.row["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))
+
+
 def measure_frames(
-    source: FrameSource, references: References, settings: MeasureSettings
+    source: FrameSource,
+    references: References,
+    settings: MeasureSettings,
+    *,
+    workers: int = 1,
 ) -> Iterator[MeasuredFrame]:
-    """Measure every selected frame; one row each, bad frames flagged.
+    """Measure every selected frame, in order; one row each, bad frames flagged.
 
     Parameters
     ----------
@@ -270,88 +372,27 @@ def measure_frames(
         From :func:`measure_reference`.
     settings : MeasureSettings
         Mode and parameters.
+    workers : int
+        Processes that decode and measure (see :mod:`metrology.parallel`); 1
+        measures here, frame after frame. The rows are the same either way.
 
     Yields
     ------
     MeasuredFrame
+        In the source's order. With several workers, ``image`` and the strip's
+        mask are not sent back (None).
     """
+    if workers > 1:
+        from metrology.parallel import measure_in_parallel
+
+        measured_frames = measure_in_parallel(source, references, settings, workers=workers)
+    else:
+        tracker = FrameTracker()
+        measured_frames = (measure_frame(frame, references, settings, tracker) for frame in source)
     path = TipPath()
-    rng = np.random.default_rng(settings.seed)
-    previous_mask = None  # the strip in the last frame measured, followed frame to frame
-    previous_window = None  # its bounding box, where the next frame's search starts
-    reference_scale = references.full.scale if references.full is not None else None
-    for frame in source:
-        row: dict[str, Any] = {"frame": frame.index, "file": frame.name, "time_s": frame.time_s}
-        if frame.image is None:
-            row.update(status=UNREADABLE, message=frame.error or "")
-            if settings.mode == "both":
-                row.update(paper_status=UNREADABLE, full_status=UNREADABLE)
-            yield MeasuredFrame(row)
-            continue
-        statuses, messages = [], []
-        full_result = None
-        if settings.uses_paper:
-            result = measure_paper_frame(
-                _image_of(frame, settings), references.paper, parameters=settings.paper
-            )
-            tip_u, tip_v = result.tip_px if result.tip_px is not None else (None, None)
-            row.update(
-                paper_displacement_mm=result.displacement_mm,
-                paper_angle_deg=result.angle_deg,
-                paper_tip_u_px=tip_u,
-                paper_tip_v_px=tip_v,
-            )
-            statuses.append(result.status)
-            if result.message:
-                messages.append(f"paper: {result.message}")
-            if settings.mode == "both":
-                row["paper_status"] = result.status
-        if settings.uses_full:
-            full_result = measure_full_frame(
-                frame.image,
-                references.full,
-                parameters=settings.full,
-                previous_mask=previous_mask,
-                previous_window=previous_window,
-            )
-            if full_result.strip_mask is not None:
-                previous_mask = full_result.strip_mask
-                previous_window = full_result.strip_window
-            values = dict(full_result.values)
-            if full_result.tip_mm is not None:
-                length, u_length = path.advance(
-                    full_result.tip_mm, full_result.tip_cov_mm2, full_result.tip_draws_mm
-                )
-                rel = reference_scale.u_scale_px_per_mm / reference_scale.scale_px_per_mm
-                values["tip_path_mm"] = length
-                values["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))
-                values["tip_u_px"], values["tip_v_px"] = (
-                    float(v) for v in full_result.centerline.tip_px
-                )
-            values["strip_fragments"] = full_result.n_fragments
-            if settings.monte_carlo:
-                values.update(
-                    monte_carlo_uncertainties(
-                        full_result,
-                        references.full,
-                        parameters=settings.full,
-                        n_samples=settings.monte_carlo,
-                        rng=rng,
-                    )
-                )
-            row.update(values)
-            statuses.append(full_result.status)
-            if full_result.message:
-                messages.append(
-                    full_result.message
-                    if settings.mode == "full"
-                    else f"full: {full_result.message}"
-                )
-            if settings.mode == "both":
-                row["full_status"] = full_result.status
-        row["status"] = next((status for status in statuses if status != "ok"), "ok")
-        row["message"] = "; ".join(messages)
-        yield MeasuredFrame(row, full_result, frame.image)
+    for measured in measured_frames:
+        _add_tip_path(measured, path, references)
+        yield measured
 
 
 @dataclass(frozen=True)
@@ -468,6 +509,7 @@ def run_measurement(
     overwrite: bool = False,
     command_line: list[str] | None = None,
     progress: Callable[[MeasuredFrame], None] | None = None,
+    workers: int = 1,
 ) -> RunSummary:
     """Measure a source into a results folder.
 
@@ -493,6 +535,8 @@ def run_measurement(
         Recorded in ``run.json``; defaults to ``sys.argv``.
     progress : callable, optional
         Called with each measured frame after its row is written.
+    workers : int
+        Processes that decode and measure the frames (:func:`measure_frames`).
 
     Returns
     -------
@@ -506,6 +550,10 @@ def run_measurement(
         The folder holds results and ``overwrite`` is False.
     """
     out_dir = Path(out_dir)
+    if workers > 1:
+        from metrology.parallel import worker_context
+
+        worker_context()  # the workers' server imports while the reference is measured
     references = measure_reference(source, settings)
     prepare_output_folder(out_dir, overwrite=overwrite, marker="run.json")
     started = datetime.now(UTC)
@@ -524,6 +572,7 @@ def run_measurement(
             "opencv": cv2.__version__,
             "numpy": np.__version__,
         },
+        "workers": workers,
     }
     if references.paper is not None:
         record["paper_reference"] = asdict(references.paper)
@@ -547,7 +596,7 @@ def run_measurement(
             curvature = CsvRowWriter(out_dir / "curvature.csv", CURVATURE_COLUMNS)
             centerlines = CsvRowWriter(out_dir / "centerlines.csv", CENTERLINE_COLUMNS)
             writers += [curvature, centerlines]
-        for measured in measure_frames(source, references, settings):
+        for measured in measure_frames(source, references, settings, workers=workers):
             measurements.write(measured.row)
             if measured.full is not None and measured.full.shape is not None:
                 curvature_rows, centerline_rows = _shape_rows(

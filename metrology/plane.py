@@ -102,12 +102,19 @@ class PlaneMapping:
         turned = rotation @ jacobian
         if turned[1, 1] < 0:  # the board's y runs up the image: mirror it
             rotation = np.diag([1.0, -1.0]) @ rotation
-        origin = self.map(clamp_px)[0]
+        return _SamplePlaneConverter(self, self.map(clamp_px)[0], rotation)
 
-        def convert(points_px: np.ndarray) -> np.ndarray:
-            return (self.map(points_px) - origin) @ rotation.T
 
-        return convert
+@dataclass(frozen=True)
+class _SamplePlaneConverter:
+    """Undistorted pixels to sample-plane mm (picklable, for worker processes)."""
+
+    plane: PlaneMapping
+    origin: np.ndarray
+    rotation: np.ndarray
+
+    def __call__(self, points_px: np.ndarray) -> np.ndarray:
+        return (self.plane.map(points_px) - self.origin) @ self.rotation.T
 
 
 def plane_from_board_image(
