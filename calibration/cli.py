@@ -85,12 +85,33 @@ def expand_image_arguments(arguments: Sequence[str], *, suffixes=IMAGE_SUFFIXES)
     return out
 
 
-def _progress_or_none():
-    if not sys.stderr.isatty():
-        return None
+def _progress_bar(
+    description: str, *, unit: str = "image", total: int | None = None, iterable=None
+):
+    """A tqdm bar with rate and time left on standard error, shown only on a terminal.
+
+    ``disable=None`` is tqdm's terminal test: in pipes, files and CI logs
+    nothing is written.
+    """
     from tqdm import tqdm
 
-    return lambda items: tqdm(items, desc="detecting", unit="image", file=sys.stderr)
+    return tqdm(
+        iterable,
+        total=total,
+        desc=description,
+        unit=unit,
+        disable=None,
+        leave=False,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
+def _progress_or_none(description: str = "detecting"):
+    """A wrapper that shows a bar over images on a terminal; None when stderr is not one."""
+    if not sys.stderr.isatty():
+        return None
+    return lambda items: _progress_bar(description, iterable=items)
 
 
 # -- calibrate ------------------------------------------------------------------------
@@ -191,7 +212,7 @@ def run_undistort(args: argparse.Namespace) -> int:
                 f"{len(existing)} output file(s) exist already in {str(out_dir)!r} "
                 f"(e.g. {existing[0].name}); pass --overwrite or choose another --out"
             )
-    progress = _progress_or_none()
+    progress = _progress_or_none("undistorting")
     pairs = list(zip(images, targets, strict=True))
     iterator = progress(pairs) if progress else pairs
     written = 0
@@ -225,11 +246,14 @@ def _undistort_video(source: Path, out_dir: Path, undistorter, args, cv2) -> int
                 f"{str(target)!r} exists; pass --overwrite or choose another --out"
             )
     count = 0
+    total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    bar = _progress_bar("undistorting", unit="frame", total=total if total > 0 else None)
     try:
         while True:
             ok, frame = capture.read()
             if not ok:
                 break
+            bar.update()
             undistorted = undistorter(frame)
             if fmt == "mp4":
                 if writer is None:
@@ -251,6 +275,7 @@ def _undistort_video(source: Path, out_dir: Path, undistorter, args, cv2) -> int
                 cv2.imwrite(str(frame_path), undistorted)
             count += 1
     finally:
+        bar.close()
         capture.release()
         if writer is not None:
             writer.release()

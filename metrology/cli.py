@@ -10,6 +10,7 @@ with exact ground truth and validate against them; compare series. Run
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import sys
 from collections.abc import Sequence
@@ -94,10 +95,18 @@ def _register_measure(subparsers) -> None:
             "  ipmc measure 'frames/*.png' --out results/s02 --fps 50 --roi 100,0,900,700\n"
             "  ipmc measure clip.mp4 --out results/s03 --mode both --camera camera.yaml \\\n"
             "      --circle-offset-mm 4 --camera-distance-mm 200 --circle-tolerance-mm 0.05\n"
-            "writes results/sample01/measurements.csv (one row per frame) and run.json"
+            "  ipmc measure 0 --live --out results/live01 --stop 500\n"
+            "  ipmc measure clip.mp4 --live --out results/rehearsal\n"
+            "writes results/sample01/measurements.csv (one row per frame) and run.json;\n"
+            "with --live, camera 0's frames (or clip.mp4 played at its frame rate) are\n"
+            "measured as they arrive, one line per frame on stdout; Ctrl-C stops"
         ),
     )
-    parser.add_argument("source", help="video file, folder of images, or a quoted glob")
+    parser.add_argument(
+        "source",
+        help="video file, folder of images, a quoted glob, or a camera index (0, 1, ...; "
+        "needs --live; a folder named 0 is ./0)",
+    )
     parser.add_argument("--out", required=True, type=Path, help="results folder")
     parser.add_argument(
         "--mode",
@@ -139,6 +148,39 @@ def _register_measure(subparsers) -> None:
     )
     parser.add_argument(
         "--overwrite", action="store_true", help="replace an existing results folder"
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes that decode and measure (the rows are the same; use the number "
+        "of cores for long clips: each worker starts in about a second)",
+    )
+    output = parser.add_argument_group("pictures")
+    output.add_argument(
+        "--overlay",
+        action="store_true",
+        help="also write overlay.mp4: each frame with the circle fit, centerline, clamp, "
+        "tip and values drawn on it (flagged frames also as PNG in overlay_frames/)",
+    )
+    output.add_argument(
+        "--overlay-frames",
+        default=None,
+        metavar="I,J,...",
+        help="source frame indices also saved as annotated PNGs (with --overlay)",
+    )
+    output.add_argument(
+        "--plots",
+        action="store_true",
+        help="also write plots (PNG and SVG) of the results into OUT/plots/",
+    )
+    parser.add_argument(
+        "--live",
+        action="store_true",
+        help="measure frames as they arrive and print one line per frame on stdout: from "
+        "a camera index, or a video file played at its frame rate (--fps overrides); frames "
+        "the measurement cannot keep up with are dropped (the gaps in the frame column); "
+        "stops at the end, at --stop, or on Ctrl-C",
     )
     full = parser.add_argument_group("full mode: scale, parallax and uncertainty")
     full.add_argument(
@@ -223,18 +265,50 @@ def _measure_options(args: argparse.Namespace):
 
 
 def _run_measure(args: argparse.Namespace) -> int:
+    from metrology.live import is_camera_index
     from metrology.options import prepare_measurement
     from metrology.pipeline import run_measurement
 
+    if args.live or is_camera_index(args.source):
+        return _run_live_measure(args)
+    if args.workers < 1:
+        return _error(f"--workers {args.workers}: expected at least 1")
+    if args.overlay and args.workers > 1:
+        return _error(
+            "--overlay draws on the frames as they are measured, in this process: "
+            "use it with --workers 1"
+        )
     source, settings = prepare_measurement(_measure_options(args))
-    with _progress_bar(len(source) or None, "measure") as bar:
+    with contextlib.ExitStack() as stack:
+        bar = stack.enter_context(_progress_bar(len(source) or None, "measure"))
+        observers = [lambda measured: bar.update()]
+        if args.overlay:
+            from metrology.overlay import OverlayWriter
+
+            overlay = stack.enter_context(
+                OverlayWriter(
+                    Path(args.out) / "overlay.mp4",
+                    references=Path(args.out),
+                    fps=source.fps,
+                    png_frames=set(_parse_frame_list(args.overlay_frames)),
+                    png_flagged=True,
+                    preprocess=settings.preprocess,
+                )
+            )
+            observers.append(overlay)
+
+        def progress(measured) -> None:
+            for observer in observers:
+                observer(measured)
+
         summary = run_measurement(
             source,
             args.out,
             settings,
             overwrite=args.overwrite,
             command_line=args.command_line,
-            progress=lambda measured: bar.update(),
+            progress=progress,
+            workers=args.workers,
         )
     flagged = summary.n_frames - summary.status_counts.get("ok", 0)
     counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
@@ -246,7 +320,95 @@ def _run_measure(args: argparse.Namespace) -> int:
     written = ["measurements.csv", "run.json"]
     if settings.uses_full:
         written += ["curvature.csv", "centerlines.csv"]
+    if args.overlay:
+        written += ["overlay.mp4", "overlay_frames/ (the chosen and flagged frames)"]
     print(f"wrote {', '.join(written)} in {summary.out_dir}")
+    if args.plots:
+        from metrology.plots import plot_run
+
+        paths = plot_run(summary.out_dir)
+        print(f"wrote {len(paths)} plot files in {summary.out_dir / 'plots'}")
+    return EXIT_OK
+
+
+def _parse_frame_list(text: str | None) -> list[int]:
+    from metrology.errors import MetrologyError
+
+    if not text:
+        return []
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise MetrologyError(
+            f"--overlay-frames {text!r}: expected frame indices such as 0,50,100"
+        ) from None
+
+
+def _run_live_measure(args: argparse.Namespace) -> int:
+    """``ipmc measure --live``: measure frames as they arrive, one line each on stdout.
+
+    Standard output carries only the rows (it can be piped); the notice and the
+    summary go to standard error. The results folder is written as usual.
+    """
+    from metrology.live import LiveSource, format_live_row, play_in_real_time
+    from metrology.options import prepare_measurement
+    from metrology.pipeline import run_measurement
+
+    if not args.live:
+        hint = ""
+        if Path(args.source).exists():
+            hint = f", or write ./{args.source} for the file or folder of that name"
+        return _error(
+            f"SOURCE {args.source} is a camera index: add --live to measure camera "
+            f"{args.source} as its frames arrive{hint}"
+        )
+    if args.reference is not None:
+        return _error("--reference: a live source's reference frame is the first frame received")
+    source, settings = prepare_measurement(_measure_options(args))
+    if not isinstance(source, LiveSource):
+        source = play_in_real_time(source)
+    with source:
+        print(
+            f"live: measuring {source.describe()} as frames arrive, one line per frame; "
+            "Ctrl-C stops",
+            file=sys.stderr,
+            flush=True,
+        )
+        last_frame: list[int] = []
+
+        def show(measured) -> None:
+            frame = measured.row["frame"]
+            dropped = frame - last_frame[0] - 1 if last_frame else 0
+            last_frame[:] = [frame]
+            print(format_live_row(measured.row, settings.mode, dropped=dropped), flush=True)
+
+        try:
+            summary = run_measurement(
+                source,
+                args.out,
+                settings,
+                overwrite=args.overwrite,
+                command_line=args.command_line,
+                progress=show,
+            )
+        except KeyboardInterrupt:
+            print(
+                f"live: stopped by Ctrl-C after {source.delivered} frames "
+                f"({source.dropped} dropped)",
+                file=sys.stderr,
+            )
+            raise
+    counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
+    print(
+        f"measured {summary.n_frames} frames ({counts}) from {source.describe()}; "
+        f"{source.dropped} dropped (measurement slower than the source); "
+        f"stopped: {source.end_reason}; scale {summary.scale_px_per_mm:.4f} px/mm",
+        file=sys.stderr,
+    )
+    written = ["measurements.csv", "run.json"]
+    if settings.uses_full:
+        written += ["curvature.csv", "centerlines.csv"]
+    print(f"wrote {', '.join(written)} in {summary.out_dir}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -565,6 +727,160 @@ def _run_threshold(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# ----------------------------------------------------------------------------- batch
+
+
+def _register_batch(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "batch",
+        summary="measure a whole study: many sources, or a YAML manifest of samples",
+        example=(
+            "  ipmc batch clips/*.mp4 --out study --mode full\n"
+            "  ipmc batch study.yaml --out results --workers 2\n"
+            "  ipmc batch study.yaml --out trial --set stop=20\n"
+            "  ipmc batch study.yaml --out results --dask-scheduler tcp://10.0.0.5:8786\n"
+            "writes results/<sample>/ (what 'ipmc measure' writes), results/summary.csv\n"
+            "(one row per sample: status, error, frames, flagged frames, peak displacement,\n"
+            "theta_tip and curvature with their u) and results/batch.json. A re-run skips\n"
+            "samples complete with the same options and measures the others again. Exit\n"
+            "status 2 if any sample failed, after all ran. Manifest: docs/batch.md"
+        ),
+    )
+    parser.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="video, folder of images or quoted glob (one sample each, named after it), "
+        "or a YAML manifest (.yaml/.yml) naming each sample's source and options",
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="batch folder: a results folder per sample, summary.csv and batch.json",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=["paper", "full", "both"],
+        default=None,
+        help="measurement mode of every sample, over the manifest's (None: the "
+        "manifest's, else 'paper')",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="settings",
+        metavar="KEY=VALUE",
+        help="an 'ipmc measure' option for every sample, over the manifest's values "
+        "(repeatable): --set circle-offset-mm=4 --set camera=camera.yaml",
+    )
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="local worker processes (None: the CPU count, at most one per sample)",
+    )
+    where.add_argument(
+        "--dask-scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="measure on this Dask distributed scheduler (tcp://host:8786) instead; its "
+        "workers must see the sources and --out at the same paths",
+    )
+    parser.set_defaults(func=_run_batch)
+
+
+def _sample_progress_bar(total: int, done: int):
+    """Like :func:`_progress_bar`, counting samples (``done`` of them already)."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total,
+        initial=done,
+        desc="batch",
+        unit="sample",
+        disable=None,
+        leave=False,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+
+
+def _run_batch(args: argparse.Namespace) -> int:
+    from metrology.batch import load_samples, parse_setting, plan_batch, run_batch
+
+    overrides = dict(parse_setting(text) for text in args.settings)
+    if args.mode is not None:
+        overrides["mode"] = args.mode
+    plan = plan_batch(load_samples(args.inputs, overrides=overrides), args.out)
+    with _sample_progress_bar(len(plan.samples), len(plan.skipped)) as bar:
+        summary = run_batch(
+            plan,
+            workers=args.workers,
+            dask_scheduler=args.dask_scheduler,
+            command_line=args.command_line,
+            progress=lambda result: bar.update(),
+        )
+    failed = summary.failed
+    measured = sum(result.ok for result in summary.measured)
+    print(
+        f"{len(summary.results)} samples: {measured} measured, {len(summary.skipped)} "
+        f"skipped (complete with the same options), {len(failed)} failed"
+    )
+    print(f"wrote {summary.summary_csv} and a results folder per sample in {summary.out_dir}")
+    for result in failed:
+        print(f"ipmc: error: sample {result.sample}: {result.error}", file=sys.stderr)
+    return EXIT_USAGE if failed else EXIT_OK
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _register_report(subparsers) -> None:
+    parser = _add_command(
+        subparsers,
+        "report",
+        summary="write one self-contained HTML page of a results or batch folder",
+        example=(
+            "  ipmc report results/sample01\n"
+            "  ipmc report study --out study-report.html\n"
+            "writes DIR/report.html (images embedded, no external files): parameters, scale\n"
+            "and uncertainty budget, plots, and the flagged frames with thumbnails re-read\n"
+            "from the source named in run.json; a batch folder (summary.csv and a results\n"
+            "folder per sample) gets one page listing every sample and its status"
+        ),
+    )
+    parser.add_argument(
+        "dir",
+        type=Path,
+        metavar="DIR",
+        help="results folder of 'ipmc measure' (run.json) or batch folder (summary.csv)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="HTML file to write (None: DIR/report.html)"
+    )
+    parser.add_argument(
+        "--max-thumbnails",
+        type=int,
+        default=48,
+        metavar="N",
+        help="flagged frames shown with a thumbnail, per run (the table lists more)",
+    )
+    parser.set_defaults(func=_run_report)
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from metrology.report import write_report
+
+    path = write_report(args.dir, args.out, max_thumbnails=args.max_thumbnails)
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -586,11 +902,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ipmc {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _register_measure(subparsers)
+    _register_batch(subparsers)
     _register_compare(subparsers)
     _register_synth(subparsers)
     _register_demo(subparsers)
     _register_validate(subparsers)
     _register_threshold(subparsers)
+    _register_report(subparsers)
     from calibration.cli import register as register_calibration
 
     register_calibration(subparsers)

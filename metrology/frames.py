@@ -9,6 +9,10 @@ A frame that cannot be decoded does not stop the iteration: it arrives with
 ``image=None`` and an ``error`` that says why, so the caller can flag its row
 and go on. A source that cannot be opened at all raises
 :class:`~metrology.errors.FrameSourceError`.
+
+A camera index (a string of digits, such as ``"0"``) opens a live source,
+:class:`metrology.live.LiveSource`, with the same interface: frames as the
+camera delivers them, timed by their arrival.
 """
 
 from __future__ import annotations
@@ -19,11 +23,15 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from metrology.errors import FrameSourceError
+
+if TYPE_CHECKING:
+    from metrology.live import LiveSource
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -328,7 +336,7 @@ def open_frames(
     step: int = 1,
     roi: RegionOfInterest | None = None,
     fps: float | None = None,
-) -> FrameSource:
+) -> FrameSource | LiveSource:
     """Resolve a frame source and check that it can be read.
 
     Parameters
@@ -336,7 +344,9 @@ def open_frames(
     source : str or path
         A video file OpenCV's FFmpeg backend opens (mp4, avi, mov, ...), a
         folder of images, a single image, or a glob pattern such as
-        ``"shots/*.png"`` (quote it in a shell).
+        ``"shots/*.png"`` (quote it in a shell). A string of digits is a
+        camera index: see :func:`metrology.live.open_camera` (a folder named
+        ``0`` is ``"./0"``).
     start, stop, step : int
         Read the source indices ``range(start, stop, step)``; ``stop=None``
         reads to the end.
@@ -348,15 +358,17 @@ def open_frames(
 
     Returns
     -------
-    FrameSource
-        Iterate it to stream :class:`Frame` objects.
+    FrameSource or LiveSource
+        Iterate it to stream :class:`Frame` objects; a camera's
+        :class:`~metrology.live.LiveSource` should be closed (``with``).
 
     Raises
     ------
     FrameSourceError
         The path does not exist, a folder is empty or holds no images, a glob
         matches no images, a file is neither image nor video, a video cannot be
-        opened or has no frames, or the selection is invalid.
+        opened or has no frames, a camera cannot be opened, or the selection is
+        invalid.
     """
     if start < 0:
         raise FrameSourceError(f"--start {start}: expected a frame index >= 0")
@@ -368,6 +380,13 @@ def open_frames(
         )
     if fps is not None and not (np.isfinite(fps) and fps > 0):
         raise FrameSourceError(f"--fps {fps}: expected a positive frame rate")
+
+    from metrology.live import is_camera_index
+
+    if is_camera_index(source):
+        from metrology.live import open_camera
+
+        return open_camera(int(source), start=start, stop=stop, step=step, roi=roi, fps=fps)
 
     location = os.fspath(source)
     path = Path(location)

@@ -1,0 +1,1 @@
+"""Benchmarks: throughput against a decode-only baseline (not timed tests)."""
