@@ -236,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     sources = render_footage(args.footage, args.frames)
     # Start the workers' fork server once, before any timing: every parallel run
     # below (the baseline included) forks its workers from it.
-    worker_context()
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=worker_context()) as pool:
+        pool.submit(os.getpid).result()  # waits until the server has imported the toolkit
     print(f"{os.cpu_count()} cores; {args.workers} worker processes; {args.frames} frames")
     print(f"{'format':6} {'run':9} {'frames':>6} {'s':>7} {'frames/s':>9}")
     results: dict[str, dict[str, Timing]] = {}
