@@ -79,6 +79,9 @@ class FullParameters:
     crop_origin_px : (int, int)
         Where the frames' crop starts in the camera's full image: measured
         points are shifted back by it before lens correction.
+    cropped : bool
+        The frames are a crop (``--roi``) of the frames the camera model was
+        calibrated on: they need only fit inside its image size.
     plane : PlaneMapping or None
         A board laid in the sample plane (:func:`metrology.plane.plane_from_board_image`):
         its homography gives the scale and the plane's coordinates instead of the
@@ -99,6 +102,7 @@ class FullParameters:
     knot_spacing_mm: float = 5.0
     curvature_samples: int = 51
     crop_origin_px: tuple[int, int] = (0, 0)
+    cropped: bool = False
     plane: PlaneMapping | None = None
 
     def __post_init__(self) -> None:
@@ -483,6 +487,33 @@ class _FramePoints:
         return undistort_points(self.camera, points)
 
 
+def _check_camera_size(
+    camera: Any,
+    shape: tuple[int, ...],
+    crop_origin_px: tuple[int, int],
+    cropped: bool,
+    frame_name: str,
+) -> None:
+    """A camera model fits only frames of the size it was calibrated at (a crop of
+    such a frame included)."""
+    width, height = camera.image_size
+    u0, v0 = crop_origin_px
+    frame_w, frame_h = int(shape[1]), int(shape[0])
+    fits = (
+        (u0 + frame_w <= width and v0 + frame_h <= height)
+        if cropped
+        else (frame_w, frame_h) == (width, height)
+    )
+    if not fits:
+        what = (
+            f"a {frame_w}x{frame_h} crop at ({u0}, {v0})" if cropped else (f"{frame_w}x{frame_h}")
+        )
+        raise MetrologyError(
+            f"{frame_name}: the camera model was calibrated for {width}x{height} images, "
+            f"the frames are {what}: use the model of this camera at this resolution"
+        )
+
+
 def full_reference(
     image: np.ndarray,
     *,
@@ -512,6 +543,10 @@ def full_reference(
         No circle (and no ``scale_px_per_mm``), no clamp, no strip.
     """
     grey = _grey(image)
+    if camera is not None:
+        _check_camera_size(
+            camera, grey.shape, parameters.crop_origin_px, parameters.cropped, frame_name
+        )
     threshold = parameters.threshold if parameters.threshold is not None else auto_threshold(grey)
     undistort = None
     offset = np.asarray(parameters.crop_origin_px, dtype=float)

@@ -162,6 +162,7 @@ def prepare_measurement(options: MeasureOptions):
         clamp_px=None if options.clamp is None else parse_point(options.clamp, "--clamp"),
         blur_sigma_px=options.blur_sigma_px,
         crop_origin_px=offset,
+        cropped=roi is not None and crop_in_source,
         plane=plane,
     )
     preprocess = None

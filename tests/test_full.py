@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from calibration.model import CameraModel
+from metrology.errors import MetrologyError
 from metrology.full import (
     MONTE_CARLO_QUANTITIES,
     FullParameters,
@@ -189,7 +190,7 @@ def test_a_crop_with_a_camera_model_measures_the_same(pinhole_scene):
         backend="synthetic",
     )
     x0, y0 = 30, 0
-    cropped = dataclasses.replace(parameters, crop_origin_px=(x0, y0))
+    cropped = dataclasses.replace(parameters, crop_origin_px=(x0, y0), cropped=True)
     whole = full_reference(frames[0][0], parameters=parameters, camera=camera)
     part = full_reference(frames[0][0][y0:, x0:], parameters=cropped, camera=camera)
     for image, _ in frames[1:4]:
@@ -234,3 +235,23 @@ def test_search_near_the_previous_strip_measures_as_the_whole_frame(pinhole_scen
         for name, value in whole.values.items():
             # Only the floating-point rounding of shifted coordinates differs.
             assert near.values[name] == pytest.approx(value, rel=1e-9, abs=1e-9, nan_ok=True), name
+
+
+def test_a_camera_model_of_another_image_size_is_refused(pinhole_scene):
+    # A model calibrated at another resolution would scale every point wrongly
+    # (a 3% error, silently): the reference frame is refused, naming both sizes.
+    spec, frames, parameters, _ = pinhole_scene
+    camera = scene_camera_model(dataclasses.replace(spec, image_width_px=1280))
+    with pytest.raises(MetrologyError, match=r"calibrated for 1280x\d+ images.*1100x700"):
+        full_reference(frames[0][0], parameters=parameters, camera=camera)
+    # A crop of a frame of the model's size is fine; one reaching past it is not.
+    model = scene_camera_model(spec)
+    crop = frames[0][0][:, :1000]
+    inside = dataclasses.replace(parameters, crop_origin_px=(0, 0), cropped=True)
+    assert full_reference(crop, parameters=inside, camera=model).scale.scale_px_per_mm > 0
+    with pytest.raises(MetrologyError, match="crop at"):
+        full_reference(
+            crop,
+            parameters=dataclasses.replace(parameters, crop_origin_px=(150, 0), cropped=True),
+            camera=model,
+        )
