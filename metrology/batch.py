@@ -928,17 +928,11 @@ def _worker_failure(sample: Sample, out_dir: Path, error: BaseException) -> dict
 
 
 def _pool_context():
-    """A start method that is safe in a process with threads (fork is not)."""
-    import multiprocessing
+    """The workers' start method: :func:`metrology.parallel.worker_context`, a fork
+    server that has imported the measurement stage once (safe with threads)."""
+    from metrology.parallel import worker_context
 
-    if "forkserver" not in multiprocessing.get_all_start_methods():
-        return multiprocessing.get_context("spawn")
-    context = multiprocessing.get_context("forkserver")
-    # The fork server imports the measurement stage once (about 2 s) and forks every
-    # worker of every pool from it, instead of each worker importing it again. This
-    # only takes effect if the server has not started yet, and only adds imports.
-    context.set_forkserver_preload(["metrology.batch", "metrology.pipeline"])
-    return context
+    return worker_context()
 
 
 def _local_completions(

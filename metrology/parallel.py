@@ -168,8 +168,11 @@ def worker_context() -> multiprocessing.context.BaseContext:
     a process whose OpenCV and BLAS threads are running. Call it early (before the
     reference frame is measured) to have the server import while the parent works.
     """
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")  # pragma: no cover - Windows
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["metrology.pipeline", "metrology.parallel"])
+    # Takes effect when the server is not running yet; it only adds imports.
+    context.set_forkserver_preload(["metrology.pipeline", "metrology.parallel", "metrology.batch"])
     from multiprocessing import forkserver
 
     forkserver.ensure_running()
