@@ -28,7 +28,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from metrology.errors import MetrologyError
@@ -245,16 +245,24 @@ def _sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     mode="nearest")``: a point outside is moved to the nearest edge.
     """
     height, width = grey.shape[:2]
+    if height < 2 or width < 2:
+        return ndimage.map_coordinates(
+            grey, [v.ravel(), u.ravel()], order=1, mode="nearest"
+        ).reshape(u.shape)
     u = np.clip(u, 0.0, width - 1.0)
     v = np.clip(v, 0.0, height - 1.0)
-    u0 = np.minimum(np.floor(u).astype(np.intp), max(width - 2, 0))
-    v0 = np.minimum(np.floor(v).astype(np.intp), max(height - 2, 0))
+    # The cell's top-left pixel; the last row and column use the cell before them
+    # (with a fraction of 1), so every corner is inside the image.
+    u0 = np.minimum(u.astype(np.intp), width - 2)
+    v0 = np.minimum(v.astype(np.intp), height - 2)
     fu, fv = u - u0, v - v0
-    u1 = np.minimum(u0 + 1, width - 1)
-    v1 = np.minimum(v0 + 1, height - 1)
-    top = grey[v0, u0] * (1.0 - fu) + grey[v0, u1] * fu
-    bottom = grey[v1, u0] * (1.0 - fu) + grey[v1, u1] * fu
-    return top * (1.0 - fv) + bottom * fv
+    flat = np.ascontiguousarray(grey).ravel()
+    corner = v0 * width + u0
+    top_left, top_right = flat[corner], flat[corner + 1]
+    bottom_left, bottom_right = flat[corner + width], flat[corner + width + 1]
+    top = top_left + fu * (top_right - top_left)
+    bottom = bottom_left + fu * (bottom_right - bottom_left)
+    return top + fv * (bottom - top)
 
 
 def _darkness_profiles(

@@ -261,6 +261,24 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
+class _GreyFrame:
+    """A frame whose grey levels are converted window by window, when asked for:
+    a time series only ever looks near the strip."""
+
+    def __init__(self, image: np.ndarray) -> None:
+        self._image = image
+        self.shape = image.shape[:2]
+        self._whole: np.ndarray | None = image if image.ndim == 2 else None
+
+    def __getitem__(self, slices: tuple[slice, slice]) -> np.ndarray:
+        if self._whole is not None:
+            return self._whole[slices]
+        if slices == (slice(0, self.shape[0]), slice(0, self.shape[1])):
+            self._whole = _grey(self._image)
+            return self._whole
+        return cv2.cvtColor(self._image[slices], cv2.COLOR_BGR2GRAY)
+
+
 def _circle_disc(
     shape: tuple[int, ...],
     circle: CircleDetection,
@@ -376,7 +394,10 @@ _DARK_BLUR_PAD_PX = 4
 
 
 def _dark_in_window(
-    grey: np.ndarray, threshold: float, circle: CircleDetection | None, window: Window
+    grey: np.ndarray | _GreyFrame,
+    threshold: float,
+    circle: CircleDetection | None,
+    window: Window,
 ) -> np.ndarray:
     """:func:`_dark_mask` of the frame, computed in ``window`` only.
 
@@ -675,7 +696,7 @@ CENTERLINE_MARGIN_THICKNESSES = 4.0
 
 
 def _segment_in_window(
-    grey: np.ndarray,
+    grey: np.ndarray | _GreyFrame,
     reference: FullReference,
     clamp_px: tuple[float, float],
     previous_mask: np.ndarray | None,
@@ -714,7 +735,7 @@ def _segment_in_window(
 
 
 def _centerline_in_window(
-    grey: np.ndarray,
+    grey: np.ndarray | _GreyFrame,
     strip_mask: np.ndarray,
     strip_window: Window,
     clamp_px: tuple[float, float],
@@ -777,7 +798,7 @@ def measure_full_frame(
     -------
     FullResult
     """
-    grey = _grey(image)
+    grey = _GreyFrame(image)
     coarse = (float(reference.clamp_px[0]), float(reference.clamp_px[1]))
     try:
         strip, search = _segment_in_window(grey, reference, coarse, previous_mask, previous_window)
