@@ -431,7 +431,15 @@ def sample_options(options: Mapping[str, Any], *, where: str = "options") -> Mea
         key: _checked_value(key, value, hints[key], where=where) if key in hints else value
         for key, value in normalised.items()
     }
-    return MeasureOptions.from_mapping(checked, where=where)
+    result = MeasureOptions.from_mapping(checked, where=where)
+    from metrology.live import is_camera_index
+
+    if is_camera_index(result.source):
+        raise MetrologyError(
+            f"{where}: source {result.source!r} is a camera index; a batch measures "
+            f"recorded videos and frame folders (write ./{result.source} for a folder)"
+        )
+    return result
 
 
 def options_record(options: MeasureOptions) -> dict[str, Any]:

@@ -199,6 +199,15 @@ class FullReference:
             "u_reference_axis_deg": math.degrees(self.u_phi0_rad),
             "tip0_mm": self.tip0_mm.tolist(),
             "u_calibration_px": self.u_calibration_px,
+            # The detection in the frame's own (distorted, cropped) pixels, for overlays.
+            "circle": None
+            if self.circle is None
+            else {
+                "centre_px": [float(c) for c in self.circle.centre_px],
+                "semi_axes_px": [float(a) for a in self.circle.semi_axes_px],
+                "angle_deg": float(self.circle.angle_deg),
+                "fit_rms_px": float(self.circle.fit_rms_px),
+            },
         }
 
 

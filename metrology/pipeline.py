@@ -621,6 +621,9 @@ def run_measurement(
             n_frames=sum(counts.values()),
             status_counts=dict(sorted(counts.items())),
         )
+        stream = getattr(source, "record", None)
+        if callable(stream):  # a live source: what it received and dropped
+            record["source"] = {**record["source"], **stream()}
         write_json(json_path, record)
     return RunSummary(out_dir, sum(counts.values()), dict(counts), references, state)
 

@@ -606,3 +606,9 @@ def test_peaks_come_from_ok_frames_of_the_quantitys_own_mode(tmp_path):
     assert (result.peak_max_curvature_per_mm, result.peak_max_curvature_per_mm_u) == (0.02, 2e-4)
     assert result.scale_px_per_mm == 6.0 and result.source == "clip.mp4"
     assert SampleResult.from_record(result.as_record()) == result
+
+
+def test_a_camera_index_is_not_a_batch_sample():
+    with pytest.raises(MetrologyError, match=r"sample x: source '0' is a camera index.*\./0"):
+        sample_options({"source": "0"}, where="sample x")
+    assert sample_options({"source": "./0"}).source == "./0"

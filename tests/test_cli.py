@@ -98,3 +98,32 @@ def test_synth_calibration_views_calibrate_through_the_cli(capsys, tmp_path):
     assert "8 checkerboard views" in capsys.readouterr().out
     assert main(["synth", "calib-checkerboard", "--out", str(out), "--frames", "8"]) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_a_closed_output_pipe_ends_quietly():
+    # `ipmc measure --live ... | head -3`: the reader goes away; no traceback.
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, metrology.cli as cli\n"
+        "def flood(args):\n"
+        "    while True:\n"
+        "        print('row ' * 20)\n"
+        "cli._run_threshold = flood  # the parser binds it when main builds it\n"
+        "sys.exit(cli.main(['threshold', 'x']))\n"
+    )
+    reader = subprocess.Popen(["head", "-1"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    writer = subprocess.run(
+        [sys.executable, "-c", script],
+        stdout=reader.stdin,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ},
+        timeout=60,
+    )
+    reader.stdin.close()
+    reader.wait(timeout=10)
+    assert writer.returncode == 141
+    assert "Traceback" not in writer.stderr and writer.stderr == ""

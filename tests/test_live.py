@@ -150,6 +150,9 @@ def test_camera_rows_are_printed_as_they_arrive_and_match_truth_and_csv(
     dropped = N_FRAMES - len(frames)
     assert sum(int(p["dropped"] or 0) for p in printed) == dropped
     assert f"{dropped} dropped" in err and "stopped: the capture ended" in err
+    # run.json keeps what the stream did, once the run is over.
+    recorded = json.loads((out / "run.json").read_text())["source"]
+    assert recorded["dropped"] == dropped and recorded["measured"] == len(frames)
     # Paper mode needs a few ms a frame against 50 ms between frames: almost none
     # may be dropped even on a busy machine (the reference frame is measured twice).
     assert len(frames) >= N_FRAMES - 3
