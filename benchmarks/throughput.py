@@ -162,37 +162,61 @@ def _repeat_video(video: Path, out: Path, n_frames: int) -> Path:
     return out
 
 
+def _tree_rss_kb(root: int) -> int:
+    """Resident memory of a process and all its descendants, from ``/proc``, kB."""
+    parents: dict[int, int] = {}
+    rss: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            status = (entry / "status").read_text()
+        except OSError:
+            continue
+        pid = int(entry.name)
+        parents[pid] = int(stat.rsplit(")", 1)[1].split()[1])
+        rss[pid] = next(
+            (int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")),
+            0,
+        )
+    tree, frontier = {root}, [root]
+    while frontier:
+        parent = frontier.pop()
+        children = [pid for pid, ppid in parents.items() if ppid == parent and pid not in tree]
+        tree.update(children)
+        frontier.extend(children)
+    return sum(rss.get(pid, 0) for pid in tree)
+
+
 def peak_rss_mb(location: Path, mode: str, workers: int) -> float:
-    """Peak resident memory of ``ipmc measure`` (the largest of its processes), MB."""
+    """Peak resident memory of ``ipmc measure`` and its worker processes together, MB.
+
+    Sampled from ``/proc`` every 0.1 s while it runs (``ru_maxrss`` would not do: it
+    survives ``exec`` and so counts this process's memory at the fork).
+    """
     with tempfile.TemporaryDirectory() as out:
-        script = (
-            "import resource, sys\n"
-            "from metrology.cli import main\n"
-            "code = main(sys.argv[1:])\n"
-            "own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-            "kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n"
-            "print(max(own, kids))\n"
-            "sys.exit(code)\n"
-        )
-        result = subprocess.run(
-            [
-                sys.executable,
-                "-c",
-                script,
-                "measure",
-                str(location),
-                "--mode",
-                mode,
-                "--workers",
-                str(workers),
-                "--out",
-                str(Path(out) / "run"),
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-    return int(result.stdout.strip().splitlines()[-1]) / 1024.0
+        command = [
+            sys.executable,
+            "-m",
+            "metrology.cli",
+            "measure",
+            str(location),
+            "--mode",
+            mode,
+            "--workers",
+            str(workers),
+            "--out",
+            str(Path(out) / "run"),
+        ]
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        peak = 0
+        while process.poll() is None:
+            peak = max(peak, _tree_rss_kb(process.pid))
+            time.sleep(0.1)
+        if process.returncode != 0:
+            raise RuntimeError(f"{' '.join(command)} failed: {process.stderr.read().decode()}")
+    return peak / 1024.0
 
 
 @dataclass

@@ -614,7 +614,8 @@ def _run_demo(args: argparse.Namespace) -> int:
     print(report.table)
     print(
         f"\nscene: {report.scene_dir}\nmeasurements: {report.measurements_csv}\n"
-        f"plots: {report.plot}, {report.large_angle_plot}"
+        f"plots: {report.plot}, {report.large_angle_plot}\n"
+        f"report (open in a browser): {report.report_html}"
     )
     return EXIT_OK
 

@@ -41,6 +41,8 @@ class DemoReport:
         The measured table and the plot of measured over true.
     large_angle_plot : Path or None
         Errors against bending angle on the ``sweep`` scene, both modes.
+    report_html : Path or None
+        The HTML report of the sweep's measurement (plots, scale, flagged frames).
     """
 
     table: str
@@ -50,6 +52,7 @@ class DemoReport:
     measurements_csv: Path
     plot: Path
     large_angle_plot: Path | None = None
+    report_html: Path | None = None
 
 
 def format_error_table(rows: dict[str, ComparisonStats], *, title: str) -> str:
@@ -199,8 +202,22 @@ def run_demo(
         "the camera model\n" + sweep_table
     )
     (out / "errors.txt").write_text(table + "\n")
+    step("report of the sweep (plots, scale, flagged frames)", None)
+    from metrology.plots import plot_run
+    from metrology.report import write_report
+
+    sweep_run = out / "large-angle" / "measured"
+    plot_run(sweep_run)
+    report_html = write_report(sweep_run)
     return DemoReport(
-        table, stats, scene.folder, summary.out_dir, measurements_csv, plot, sweep.plot
+        table,
+        stats,
+        scene.folder,
+        summary.out_dir,
+        measurements_csv,
+        plot,
+        sweep.plot,
+        report_html,
     )
 
 
