@@ -204,25 +204,27 @@ def fit_shape(
         knots = np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
         spline = _lsq_spline(t, points, knots, degree, weights)
 
+    velocity = spline.derivative(1)  # built once: each derivative() makes a new spline
+    acceleration = spline.derivative(2)
     t_end = 1.0
     if tip_mm is not None:
         # Extend along the spline's own extrapolation to the tip's along-curve distance.
         end = spline(1.0)
-        direction = spline.derivative(1)(1.0)
+        direction = velocity(1.0)
         speed_end = float(np.hypot(*direction))
         beyond = float(np.dot(np.asarray(tip_mm, float) - end, direction / speed_end))
         t_end = 1.0 + max(beyond, 0.0) / speed_end
         for _ in range(3):  # refine: make the extension's arc length match
             fine = np.linspace(1.0, t_end, 64)
-            arc = np.trapezoid(np.hypot(*spline.derivative(1)(fine).T), fine)
+            arc = np.trapezoid(np.hypot(*velocity(fine).T), fine)
             if arc <= 0:
                 break
             t_end = 1.0 + (t_end - 1.0) * max(beyond, 0.0) / arc
 
     grid = np.linspace(0.0, t_end, n_dense)
     r = spline(grid)
-    d1 = spline.derivative(1)(grid)
-    d2 = spline.derivative(2)(grid)
+    d1 = velocity(grid)
+    d2 = acceleration(grid)
     speed = np.hypot(d1[:, 0], d1[:, 1])
     # Arc length by the trapezoidal rule on the dense grid (error ~ 1e-8 relative).
     s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(grid))])
@@ -231,7 +233,7 @@ def fit_shape(
 
     fitted = spline(t)
     residual = points - fitted
-    tangent_at = spline.derivative(1)(t)
+    tangent_at = velocity(t)
     tangent_at /= np.hypot(tangent_at[:, 0], tangent_at[:, 1])[:, None]
     across = residual[:, 0] * tangent_at[:, 1] - residual[:, 1] * tangent_at[:, 0]
     dof = max(points.shape[0] - (knots.size - degree - 1), 1)
