@@ -180,9 +180,10 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     )
     reachable = np.isfinite(distances)
     end = int(np.argmax(np.where(reachable, distances, -1.0)))
+    links = predecessors.tolist()  # plain ints: walking a list beats indexing an array
     path = [end]
     while path[-1] != start:
-        path.append(int(predecessors[path[-1]]))
+        path.append(links[path[-1]])
     return coordinates[path[::-1]]
 
 
