@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,7 +22,10 @@ __all__ = ["build_parser", "main"]
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a closed pipe
+EXIT_BROKEN_PIPE = 141
+#: Selections at least this long are measured on every core unless --workers says
+#: otherwise (a worker takes about a second to start).
+AUTO_PARALLEL_FRAMES = 200  # 128 + SIGPIPE, what a shell reports for a closed pipe
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -153,9 +157,10 @@ def _register_measure(subparsers) -> None:
     parser.add_argument(
         "--workers",
         type=int,
-        default=1,
-        help="processes that decode and measure (the rows are the same; use the number "
-        "of cores for long clips: each worker starts in about a second)",
+        default=None,
+        help="processes that decode and measure; the rows are the same whatever the "
+        "number (default: every core for a selection of at least "
+        f"{AUTO_PARALLEL_FRAMES} frames, else 1; 1 with --overlay)",
     )
     output = parser.add_argument_group("pictures")
     output.add_argument(
@@ -272,14 +277,18 @@ def _run_measure(args: argparse.Namespace) -> int:
 
     if args.live or is_camera_index(args.source):
         return _run_live_measure(args)
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         return _error(f"--workers {args.workers}: expected at least 1")
-    if args.overlay and args.workers > 1:
+    if args.overlay and args.workers is not None and args.workers > 1:
         return _error(
             "--overlay draws on the frames as they are measured, in this process: "
             "use it with --workers 1"
         )
     source, settings = prepare_measurement(_measure_options(args))
+    workers = args.workers
+    if workers is None:  # every core for a long selection; starting workers costs ~1 s
+        long_enough = len(source) >= AUTO_PARALLEL_FRAMES and not args.overlay
+        workers = (os.cpu_count() or 1) if long_enough else 1
     with contextlib.ExitStack() as stack:
         bar = stack.enter_context(_progress_bar(len(source) or None, "measure"))
         observers = [lambda measured: bar.update()]
@@ -309,7 +318,7 @@ def _run_measure(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             command_line=args.command_line,
             progress=progress,
-            workers=args.workers,
+            workers=workers,
         )
     flagged = summary.n_frames - summary.status_counts.get("ok", 0)
     counts = ", ".join(f"{status} {n}" for status, n in sorted(summary.status_counts.items()))
@@ -950,8 +959,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         # The reader of our output has gone (``ipmc ... | head``): stop quietly, as
         # command-line tools do; point stdout at nothing so the exit flush is silent.
-        import os
-
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
