@@ -160,7 +160,8 @@ def _register_measure(subparsers) -> None:
         default=None,
         help="processes that decode and measure; the rows are the same whatever the "
         "number (default: every core for a selection of at least "
-        f"{AUTO_PARALLEL_FRAMES} frames, else 1; 1 with --overlay)",
+        f"{AUTO_PARALLEL_FRAMES} frames of image files, or of a video in full or both "
+        "mode; else 1; 1 with --overlay)",
     )
     output = parser.add_argument_group("pictures")
     output.add_argument(
@@ -272,8 +273,6 @@ def _measure_options(args: argparse.Namespace):
 
 def _run_measure(args: argparse.Namespace) -> int:
     from metrology.live import is_camera_index
-    from metrology.options import prepare_measurement
-    from metrology.pipeline import run_measurement
 
     if args.live or is_camera_index(args.source):
         return _run_live_measure(args)
@@ -284,11 +283,19 @@ def _run_measure(args: argparse.Namespace) -> int:
             "--overlay draws on the frames as they are measured, in this process: "
             "use it with --workers 1"
         )
+    if not args.overlay and (args.workers is None or args.workers > 1):
+        # Start the workers' fork server first: it imports the toolkit on the other
+        # core while this process does the same, instead of after it.
+        from metrology.parallel import worker_context
+
+        worker_context()
+    from metrology.options import prepare_measurement
+    from metrology.pipeline import run_measurement
+
     source, settings = prepare_measurement(_measure_options(args))
     workers = args.workers
-    if workers is None:  # every core for a long selection; starting workers costs ~1 s
-        long_enough = len(source) >= AUTO_PARALLEL_FRAMES and not args.overlay
-        workers = (os.cpu_count() or 1) if long_enough else 1
+    if workers is None:
+        workers = 1 if args.overlay else _auto_workers(source, settings)
     with contextlib.ExitStack() as stack:
         bar = stack.enter_context(_progress_bar(len(source) or None, "measure"))
         observers = [lambda measured: bar.update()]
@@ -339,6 +346,16 @@ def _run_measure(args: argparse.Namespace) -> int:
         paths = plot_run(summary.out_dir)
         print(f"wrote {len(paths)} plot files in {summary.out_dir / 'plots'}")
     return EXIT_OK
+
+
+def _auto_workers(source, settings) -> int:
+    """Every core where it pays: a long selection (a worker takes about a second to
+    start) that is image files (decoding them is most of the work, and each worker
+    decodes only its own) or measured in full mode. Paper mode on a video stays in
+    one process: there every worker would decode every frame for little measuring."""
+    long_enough = len(source) >= AUTO_PARALLEL_FRAMES
+    pays = source.kind != "video" or settings.uses_full
+    return (os.cpu_count() or 1) if long_enough and pays else 1
 
 
 def _parse_frame_list(text: str | None) -> list[int]:

@@ -83,20 +83,27 @@ def test_a_source_gone_after_the_reference_is_flagged_or_reported(tmp_path, scen
         assert {m.row["status"] for m in frames} == {UNREADABLE}
 
 
-def test_measure_uses_every_core_for_a_long_selection_only(tmp_path):
+def test_measure_uses_every_core_where_it_pays(tmp_path):
     import json
     import os
 
     from metrology.cli import AUTO_PARALLEL_FRAMES, main
 
     spec = make_preset(
-        "paper", n_frames=AUTO_PARALLEL_FRAMES, scale_px_per_mm=6.0, strip_thickness_mm=0.7
+        "large-angle", n_frames=AUTO_PARALLEL_FRAMES, scale_px_per_mm=6.0, strip_thickness_mm=0.7
     )
     clip = write_scene(spec, tmp_path / "clip", video=True).video
-    for stop, expected in ((None, os.cpu_count() or 1), (AUTO_PARALLEL_FRAMES - 1, 1)):
-        out = tmp_path / f"run_{stop}"
-        argv = ["measure", str(clip), "--out", str(out)]
+    cores = os.cpu_count() or 1
+    # Full mode on a long video: every core. Paper mode on a video (every worker would
+    # decode every frame for little measuring) and a short selection: one process.
+    for mode, stop, expected in (
+        ("full", None, cores),
+        ("paper", None, 1),
+        ("full", AUTO_PARALLEL_FRAMES - 1, 1),
+    ):
+        out = tmp_path / f"run_{mode}_{stop}"
+        argv = ["measure", str(clip), "--out", str(out), "--mode", mode]
         assert main(argv + ([] if stop is None else ["--stop", str(stop)])) == 0
         record = json.loads((out / "run.json").read_text())
-        assert record["workers"] == expected
+        assert record["workers"] == expected, (mode, stop)
         assert record["n_frames"] == (stop or AUTO_PARALLEL_FRAMES)
