@@ -156,10 +156,11 @@ def _register_measure(subparsers) -> None:
     )
     parser.add_argument(
         "--workers",
-        type=int,
-        default=None,
+        type=_workers_value,
+        default="auto",
+        metavar="N|auto",
         help="processes that decode and measure; the rows are the same whatever the "
-        "number (default: every core for a selection of at least "
+        "number ('auto': every core for a selection of at least "
         f"{AUTO_PARALLEL_FRAMES} frames of image files, or of a video in full or both "
         "mode; else 1; 1 with --overlay)",
     )
@@ -276,14 +277,12 @@ def _run_measure(args: argparse.Namespace) -> int:
 
     if args.live or is_camera_index(args.source):
         return _run_live_measure(args)
-    if args.workers is not None and args.workers < 1:
-        return _error(f"--workers {args.workers}: expected at least 1")
-    if args.overlay and args.workers is not None and args.workers > 1:
+    if args.overlay and args.workers != "auto" and args.workers > 1:
         return _error(
             "--overlay draws on the frames as they are measured, in this process: "
             "use it with --workers 1"
         )
-    if not args.overlay and (args.workers is None or args.workers > 1):
+    if not args.overlay and (args.workers == "auto" or args.workers > 1):
         # Start the workers' fork server first: it imports the toolkit on the other
         # core while this process does the same, instead of after it.
         from metrology.parallel import worker_context
@@ -294,7 +293,7 @@ def _run_measure(args: argparse.Namespace) -> int:
 
     source, settings = prepare_measurement(_measure_options(args))
     workers = args.workers
-    if workers is None:
+    if workers == "auto":
         workers = 1 if args.overlay else _auto_workers(source, settings)
     with contextlib.ExitStack() as stack:
         bar = stack.enter_context(_progress_bar(len(source) or None, "measure"))
@@ -346,6 +345,20 @@ def _run_measure(args: argparse.Namespace) -> int:
         paths = plot_run(summary.out_dir)
         print(f"wrote {len(paths)} plot files in {summary.out_dir / 'plots'}")
     return EXIT_OK
+
+
+def _workers_value(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of processes or 'auto', got {text!r}"
+        ) from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1, got {value}")
+    return value
 
 
 def _auto_workers(source, settings) -> int:

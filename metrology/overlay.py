@@ -177,15 +177,9 @@ def _full_circle(full: Any) -> dict[str, Any]:
 
 
 def _recorded_circle(full: Mapping[str, Any], scale: Mapping[str, Any]) -> dict[str, Any]:
-    """The circle from ``run.json``: ``full_reference.circle`` if recorded, else the
-    scale's sub-pixel fit when it is in the frame's (distorted) pixels."""
-    circle = full.get("circle")
-    if isinstance(circle, Mapping) and circle.get("centre_px") and circle.get("semi_axes_px"):
-        return {
-            "circle_centre_px": tuple(float(c) for c in circle["centre_px"]),
-            "circle_semi_axes_px": tuple(float(a) for a in circle["semi_axes_px"]),
-            "circle_angle_deg": float(circle.get("angle_deg") or 0.0),
-        }
+    """The circle from ``run.json``, as :func:`_full_circle` takes it: the scale's
+    sub-pixel fit when it is in the frame's (distorted) pixels, else
+    ``full_reference.circle``, the detection in the frame's pixels."""
     fit = {**full.get("scale", {}), **scale}
     keys = ("circle_centre_u_px", "circle_centre_v_px", "circle_major_axis_px")
     if all(_finite(fit.get(key)) for key in keys) and not fit.get("circle_undistorted", False):
@@ -194,6 +188,13 @@ def _recorded_circle(full: Mapping[str, Any], scale: Mapping[str, Any]) -> dict[
             "circle_centre_px": (float(fit[keys[0]]), float(fit[keys[1]])),
             "circle_semi_axes_px": (float(fit[keys[2]]) / 2.0, float(minor) / 2.0),
             "circle_angle_deg": float(fit.get("circle_angle_deg") or 0.0),
+        }
+    circle = full.get("circle")
+    if isinstance(circle, Mapping) and circle.get("centre_px") and circle.get("semi_axes_px"):
+        return {
+            "circle_centre_px": tuple(float(c) for c in circle["centre_px"]),
+            "circle_semi_axes_px": tuple(float(a) for a in circle["semi_axes_px"]),
+            "circle_angle_deg": float(circle.get("angle_deg") or 0.0),
         }
     return {}
 

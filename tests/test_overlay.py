@@ -239,3 +239,24 @@ def test_paper_points_are_drawn_on_the_preprocessed_frame(tmp_path):
     plain = draw_overlay(image, row, geometry=geometry, values=False, legend=False)
     blue, green, red = (plain[..., c].astype(int) for c in range(3))
     assert not ((red > 180) & (green > 170) & (blue < 120)).any()
+
+
+def test_with_a_camera_model_the_folder_still_gives_the_circle(scene, tmp_path):
+    # In full mode with a lens model the scale's fit is in undistorted pixels, so the
+    # overlay takes the circle detection that run.json records in the frame's own
+    # pixels: within a pixel of the true rim's centre as rendered.
+    from metrology.synth.camera import scene_camera_model
+    from metrology.synth.layout import circle_outline_px
+
+    folder, _ = scene
+    camera = scene_camera_model(SPEC)
+    camera_path = tmp_path / "camera.yaml"
+    camera.save_yaml(camera_path)
+    options = MeasureOptions(str(folder), mode="full", fps=FPS, camera=camera_path, stop=2)
+    source, settings = prepare_measurement(options)
+    run_measurement(source, tmp_path / "run", settings)
+    geometry = overlay_geometry(tmp_path / "run")
+    outline = circle_outline_px(SPEC)
+    true_centre = outline.mean(axis=0)
+    assert geometry.circle_centre_px is not None
+    assert np.hypot(*(np.asarray(geometry.circle_centre_px) - true_centre)) < 1.0
