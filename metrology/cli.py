@@ -937,7 +937,9 @@ def build_parser() -> argparse.ArgumentParser:
             "examples:\n"
             "  ipmc demo                          render, calibrate, measure, compare\n"
             "  ipmc measure clip.mp4 --out res    measure a video in the paper's mode\n"
-            "  ipmc synth paper --out scene       render a scene with ground truth"
+            "  ipmc synth paper --out scene       render a scene with ground truth\n"
+            "  ipmc batch study.yaml --out study  measure every sample of a manifest\n"
+            "  ipmc report study                  one HTML page of a run or a batch"
         ),
     )
     parser.add_argument("--version", action="version", version=f"ipmc {__version__}")
