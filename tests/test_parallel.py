@@ -107,3 +107,25 @@ def test_measure_uses_every_core_where_it_pays(tmp_path):
         record = json.loads((out / "run.json").read_text())
         assert record["workers"] == expected, (mode, stop)
         assert record["n_frames"] == (stop or AUTO_PARALLEL_FRAMES)
+
+
+def test_an_interrupted_parallel_run_keeps_its_rows_and_stops_its_workers(scene, tmp_path):
+    import json
+    import multiprocessing
+
+    source, settings = prepare_measurement(MeasureOptions(source=str(scene), mode="full"))
+    seen = []
+
+    def interrupt_after_four(measured):
+        seen.append(measured.row["frame"])
+        if len(seen) == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_measurement(
+            source, tmp_path / "run", settings, workers=2, progress=interrupt_after_four
+        )
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert record["state"] == "interrupted" and record["n_frames"] == 4
+    assert [int(r["frame"]) for r in _rows(tmp_path / "run" / "measurements.csv")] == seen
+    assert multiprocessing.active_children() == []
