@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from metrology.options import MeasureOptions, prepare_measurement
-from metrology.parallel import CHUNK_FRAMES, _frames_at, worker_context
+from metrology.parallel import CHUNK_FRAMES, worker_context
 from metrology.pipeline import run_measurement
 from metrology.synth import make_preset, write_scene
 
@@ -68,7 +68,7 @@ def _decode_chunks(source, worker: int, workers: int, chunk: int) -> int:
     def mine(position: int) -> bool:
         return (position // chunk) % workers == worker
 
-    return sum(frame.image is not None for _, frame in _frames_at(source, mine, None))
+    return sum(frame.image is not None for _, frame in source.iter_positions(mine))
 
 
 def time_decode(source, workers: int) -> tuple[int, float]:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import glob as _glob
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -206,10 +206,45 @@ class FrameSource:
         return 0 if indices is None else len(indices)
 
     def __iter__(self) -> Iterator[Frame]:
-        if self.kind == "video":
-            yield from self._iter_video()
-        else:
-            yield from self._iter_files()
+        for _, frame in self.iter_positions():
+            yield frame
+
+    def iter_positions(
+        self,
+        wanted: Callable[[int], bool] | None = None,
+        *,
+        shape: tuple[int, ...] | None = None,
+    ) -> Iterator[tuple[int, Frame]]:
+        """``(position, frame)`` for the frames of the selection, in order.
+
+        Parameters
+        ----------
+        wanted : callable, optional
+            Keeps the positions (0, 1, ... within the selection) it returns True
+            for; the others are not decoded (a video's are only grabbed, to keep
+            its place). None keeps every position.
+        shape : tuple of int, optional
+            The image shape every frame must have; by default the first decoded
+            frame's. A frame of another shape is an unreadable frame.
+        """
+        frames = self._iter_video(wanted) if self.kind == "video" else self._iter_files(wanted)
+        for position, frame in frames:
+            if frame.image is not None:
+                if shape is None:
+                    shape = frame.image.shape
+                elif frame.image.shape != shape:
+                    frame = Frame(
+                        index=frame.index,
+                        name=frame.name,
+                        time_s=frame.time_s,
+                        image=None,
+                        error=(
+                            f"{self._describe(frame)} is {frame.image.shape[1]}x"
+                            f"{frame.image.shape[0]}, the sequence started with "
+                            f"{shape[1]}x{shape[0]}"
+                        ),
+                    )
+            yield position, frame
 
     def read(self, index: int) -> Frame:
         """Read the one frame at source ``index`` (ignores the selection).
@@ -256,36 +291,26 @@ class FrameSource:
             error = f"cannot decode image file {path} (truncated, corrupt or not an image)"
         return self._finish(index, path.name, image, error)
 
-    def _iter_files(self) -> Iterator[Frame]:
-        stop = len(self.files) if self.stop is None else min(self.stop, len(self.files))
-        first_shape: tuple[int, ...] | None = None
-        for index in range(self.start, stop, self.step):
-            frame = self._read_file(index, self.files[index])
-            if frame.image is not None:
-                if first_shape is None:
-                    first_shape = frame.image.shape
-                elif frame.image.shape != first_shape:
-                    frame = Frame(
-                        index=frame.index,
-                        name=frame.name,
-                        time_s=frame.time_s,
-                        image=None,
-                        error=(
-                            f"image file {self.files[index]} is "
-                            f"{frame.image.shape[1]}x{frame.image.shape[0]}, the sequence "
-                            f"started with {first_shape[1]}x{first_shape[0]}"
-                        ),
-                    )
-            yield frame
+    def _describe(self, frame: Frame) -> str:
+        if self.kind == "video":
+            return f"frame {frame.name}"
+        return f"image file {self.files[frame.index]}"
 
-    def _iter_video(self) -> Iterator[Frame]:
+    def _iter_files(self, wanted: Callable[[int], bool] | None) -> Iterator[tuple[int, Frame]]:
+        stop = len(self.files) if self.stop is None else min(self.stop, len(self.files))
+        for position, index in enumerate(range(self.start, stop, self.step)):
+            if wanted is None or wanted(position):
+                yield position, self._read_file(index, self.files[index])
+
+    def _iter_video(self, wanted: Callable[[int], bool] | None) -> Iterator[tuple[int, Frame]]:
         capture = _open_video(self.location)
         name = Path(self.location).name
         try:
             index = 0
             while self.stop is None or index < self.stop:
-                wanted = index >= self.start and (index - self.start) % self.step == 0
-                if not wanted:
+                position, offset = divmod(index - self.start, self.step)
+                keep = index >= self.start and offset == 0
+                if not keep or (wanted is not None and not wanted(position)):
                     if not capture.grab():
                         return
                     index += 1
@@ -293,7 +318,7 @@ class FrameSource:
                 ok, image = capture.read()
                 if not ok:
                     return
-                yield self._finish(index, f"{name}#{index}", image, None)
+                yield position, self._finish(index, f"{name}#{index}", image, None)
                 index += 1
         finally:
             capture.release()

@@ -22,14 +22,13 @@ import multiprocessing
 import os
 import queue as queue_module
 import traceback
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from metrology.errors import MetrologyError
 
 if TYPE_CHECKING:
-    from metrology.frames import Frame, FrameSource
+    from metrology.frames import FrameSource
     from metrology.pipeline import MeasuredFrame, MeasureSettings, References
 
 __all__ = ["CHUNK_FRAMES", "measure_in_parallel"]
@@ -46,63 +45,6 @@ _POLL_S = 1.0
 
 class WorkerError(MetrologyError):
     """A worker process failed; the message carries its traceback's last line."""
-
-
-def _selected(source: FrameSource) -> range:
-    stop = source.stop
-    if source.kind != "video":
-        count = len(source.files)
-        stop = count if stop is None else min(stop, count)
-    elif stop is None:
-        stop = 1 << 62  # a video ends when it ends
-    return range(source.start, stop, source.step)
-
-
-def _frames_at(
-    source: FrameSource, wanted: Callable[[int], bool], shape: tuple[int, ...] | None
-) -> Iterator[tuple[int, Frame]]:
-    """``(position, frame)`` for the positions of the selection that ``wanted``
-    keeps; others are not decoded (a video's are grabbed)."""
-    from metrology.frames import Frame, _open_video
-
-    indices = _selected(source)
-    if source.kind != "video":
-        for position, index in enumerate(indices):
-            if not wanted(position):
-                continue
-            frame = source._read_file(index, source.files[index])
-            if frame.image is not None and shape is not None and frame.image.shape != shape:
-                frame = Frame(
-                    index=frame.index,
-                    name=frame.name,
-                    time_s=frame.time_s,
-                    image=None,
-                    error=(
-                        f"image file {source.files[index]} is {frame.image.shape[1]}x"
-                        f"{frame.image.shape[0]}, the sequence started with "
-                        f"{shape[1]}x{shape[0]}"
-                    ),
-                )
-            yield position, frame
-        return
-    capture = _open_video(source.location)
-    name = Path(source.location).name
-    try:
-        index = 0
-        while index < indices.stop:
-            position, offset = divmod(index - source.start, source.step)
-            if index < source.start or offset != 0 or not wanted(position):
-                if not capture.grab():
-                    return
-                index += 1
-                continue
-            ok, image = capture.read()
-            if not ok:
-                return
-            yield position, source._finish(index, f"{name}#{index}", image, None)
-            index += 1
-    finally:
-        capture.release()
 
 
 def _portable(measured: MeasuredFrame) -> MeasuredFrame:
@@ -146,7 +88,7 @@ def _work(
         tracker = FrameTracker()
         batch: list[MeasuredFrame] = []
         current = None
-        for position, frame in _frames_at(source, wanted, shape):
+        for position, frame in source.iter_positions(wanted, shape=shape):
             measured = measure_frame(frame, references, settings, tracker)
             if not mine(position):
                 continue
