@@ -85,19 +85,25 @@ def expand_image_arguments(arguments: Sequence[str], *, suffixes=IMAGE_SUFFIXES)
     return out
 
 
-def _progress_bar(
-    description: str, *, unit: str = "image", total: int | None = None, iterable=None
+def progress_bar(
+    description: str,
+    *,
+    unit: str = "image",
+    total: int | None = None,
+    iterable=None,
+    initial: int = 0,
 ):
     """A tqdm bar with rate and time left on standard error, shown only on a terminal.
 
     ``disable=None`` is tqdm's terminal test: in pipes, files and CI logs
-    nothing is written.
+    nothing is written. Every ``ipmc`` command's bar is one of these.
     """
     from tqdm import tqdm
 
     return tqdm(
         iterable,
         total=total,
+        initial=initial,
         desc=description,
         unit=unit,
         disable=None,
@@ -111,7 +117,7 @@ def _progress_or_none(description: str = "detecting"):
     """A wrapper that shows a bar over images on a terminal; None when stderr is not one."""
     if not sys.stderr.isatty():
         return None
-    return lambda items: _progress_bar(description, iterable=items)
+    return lambda items: progress_bar(description, iterable=items)
 
 
 # -- calibrate ------------------------------------------------------------------------
@@ -247,7 +253,7 @@ def _undistort_video(source: Path, out_dir: Path, undistorter, args, cv2) -> int
             )
     count = 0
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
-    bar = _progress_bar("undistorting", unit="frame", total=total if total > 0 else None)
+    bar = progress_bar("undistorting", unit="frame", total=total if total > 0 else None)
     try:
         while True:
             ok, frame = capture.read()

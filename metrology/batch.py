@@ -63,6 +63,7 @@ from typing import Any
 from metrology import __version__
 from metrology.errors import MetrologyError
 from metrology.options import MeasureOptions
+from metrology.parallel import worker_context
 from metrology.results import format_cell, write_json
 
 __all__ = [
@@ -935,20 +936,12 @@ def _worker_failure(sample: Sample, out_dir: Path, error: BaseException) -> dict
     ).as_record()
 
 
-def _pool_context():
-    """The workers' start method: :func:`metrology.parallel.worker_context`, a fork
-    server that has imported the measurement stage once (safe with threads)."""
-    from metrology.parallel import worker_context
-
-    return worker_context()
-
-
 def _local_completions(
     jobs: Sequence[Sample], out_dir: Path, command_line: list[str], workers: int
 ) -> _Completions:
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=worker_context()) as pool:
         futures = {
             pool.submit(
                 measure_sample,

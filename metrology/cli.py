@@ -47,19 +47,23 @@ def _error(message: str) -> int:
     return EXIT_USAGE
 
 
-def _progress_bar(total: int | None, description: str):
-    """A tqdm bar on standard error, shown only when it is a terminal."""
-    from tqdm import tqdm
+def _progress_bar(total: int | None, description: str, *, unit: str = "frame", initial: int = 0):
+    """A bar on standard error, shown only when it is a terminal (the calibration
+    stage's, so every command's bar looks the same)."""
+    from calibration.cli import progress_bar
 
-    return tqdm(
-        total=total,
-        desc=description,
-        unit="frame",
-        disable=None,
-        leave=False,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
+    return progress_bar(description, unit=unit, total=total, initial=initial)
+
+
+def _restart(bar):
+    """A step callback ``step(description, total)`` that restarts ``bar`` for a new
+    step of a command made of several (render, calibrate, measure, ...)."""
+
+    def step(description: str, total: int | None) -> None:
+        bar.set_description(description)
+        bar.reset(total=total)
+
+    return step
 
 
 # ----------------------------------------------------------------------------- measure
@@ -639,11 +643,7 @@ def _run_demo(args: argparse.Namespace) -> int:
     from metrology.demo import run_demo
 
     with _progress_bar(None, "demo") as bar:
-
-        def step(description: str, total: int | None) -> None:
-            bar.set_description(description)
-            bar.reset(total=total)
-
+        step = _restart(bar)
         report = run_demo(
             args.out,
             command_line=args.command_line,
@@ -704,11 +704,7 @@ def _run_validate(args: argparse.Namespace) -> int:
     from metrology.validate import run_validation
 
     with _progress_bar(None, "validate") as bar:
-
-        def step(description: str, total: int | None) -> None:
-            bar.set_description(description)
-            bar.reset(total=total)
-
+        step = _restart(bar)
         report = run_validation(
             args.out,
             preset=args.preset,
@@ -835,22 +831,6 @@ def _register_batch(subparsers) -> None:
     parser.set_defaults(func=_run_batch)
 
 
-def _sample_progress_bar(total: int, done: int):
-    """Like :func:`_progress_bar`, counting samples (``done`` of them already)."""
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total,
-        initial=done,
-        desc="batch",
-        unit="sample",
-        disable=None,
-        leave=False,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
-
-
 def _run_batch(args: argparse.Namespace) -> int:
     from metrology.batch import load_samples, parse_setting, plan_batch, run_batch
 
@@ -858,7 +838,9 @@ def _run_batch(args: argparse.Namespace) -> int:
     if args.mode is not None:
         overrides["mode"] = args.mode
     plan = plan_batch(load_samples(args.inputs, overrides=overrides), args.out)
-    with _sample_progress_bar(len(plan.samples), len(plan.skipped)) as bar:
+    with _progress_bar(
+        len(plan.samples), "batch", unit="sample", initial=len(plan.skipped)
+    ) as bar:
         summary = run_batch(
             plan,
             workers=args.workers,
