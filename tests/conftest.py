@@ -46,6 +46,33 @@ def write_frames(
     return paths
 
 
+def write_rendered_frames(
+    folder: Path, spec, *, painted_over: int | None = None, unreadable: int | None = None
+) -> list:
+    """Render ``spec``'s frames into ``folder`` as PNGs; return their truth rows.
+
+    ``painted_over``: that frame's strip below and right of its tip's neighbourhood
+    is painted with the background (the strip looks shorter: flagged
+    ``length_changed`` but readable). ``unreadable``: that file is replaced by bytes
+    no decoder reads.
+    """
+    from metrology.synth import render_background, render_frame
+
+    background = render_background(spec)
+    images, truths = [], []
+    for index in range(spec.n_frames):
+        image, truth = render_frame(spec, index, background=background)
+        if index == painted_over:
+            u, v = round(truth.tip_u_px), round(truth.tip_v_px)
+            image[v - 40 :, u - 30 :] = 235
+        images.append(image)
+        truths.append(truth)
+    paths = write_frames(folder, images)
+    if unreadable is not None:
+        paths[unreadable].write_bytes(b"not an image")
+    return truths
+
+
 @pytest.fixture
 def drawn_sequence(tmp_path: Path) -> Path:
     """Twelve frames, the tip moving right by 3 px a frame, named frame_0..frame_11."""

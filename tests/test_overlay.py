@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import write_frames
+from conftest import write_rendered_frames
 
 from metrology.options import MeasureOptions, prepare_measurement
 from metrology.overlay import (
@@ -19,7 +19,7 @@ from metrology.overlay import (
     overlay_geometry,
 )
 from metrology.pipeline import run_measurement
-from metrology.synth import make_preset, render_background, render_frame
+from metrology.synth import make_preset
 
 #: A small rendered scene: 528 x 336 px, the strip bending to 270 degrees and back.
 SPEC = make_preset("large-angle", n_frames=7, scale_px_per_mm=6.0, strip_thickness_mm=0.7)
@@ -32,11 +32,7 @@ FPS = 50.0
 def scene(tmp_path_factory) -> tuple[Path, list]:
     """The rendered frames (one replaced by garbage) and their exact truth."""
     folder = tmp_path_factory.mktemp("overlay") / "frames"
-    background = render_background(SPEC)
-    rendered = [render_frame(SPEC, i, background=background) for i in range(SPEC.n_frames)]
-    paths = write_frames(folder, [image for image, _ in rendered])
-    paths[UNREADABLE].write_bytes(b"not an image")
-    return folder, [truth for _, truth in rendered]
+    return folder, write_rendered_frames(folder, SPEC, unreadable=UNREADABLE)
 
 
 def measure_with_overlay(folder: Path, out: Path, mode: str, **overlay_options):

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import write_frames
+from conftest import write_rendered_frames
 from matplotlib.collections import LineCollection, PolyCollection
 
 from metrology.errors import MetrologyError
@@ -23,7 +23,7 @@ from metrology.plots import (
     run_figures,
     save_figure,
 )
-from metrology.synth import make_preset, render_background, render_frame
+from metrology.synth import make_preset
 
 SPEC = make_preset("large-angle", n_frames=7, scale_px_per_mm=6.0, strip_thickness_mm=0.7)
 #: A frame whose strip's lower part is painted over: flagged ``length_changed``.
@@ -35,15 +35,7 @@ ALL_PLOTS = {"displacement", "angle", "curvature", "kymograph", "centerlines", "
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("plots") / "frames"
-    background = render_background(SPEC)
-    images = []
-    for index in range(SPEC.n_frames):
-        image, truth = render_frame(SPEC, index, background=background)
-        if index == DAMAGED:
-            u, v = round(truth.tip_u_px), round(truth.tip_v_px)
-            image[v - 40 :, u - 30 :] = 235
-        images.append(image)
-    write_frames(folder, images)
+    write_rendered_frames(folder, SPEC, painted_over=DAMAGED)
     return folder
 
 

@@ -7,14 +7,14 @@ import shutil
 from pathlib import Path
 
 import pytest
-from conftest import write_frames
+from conftest import write_rendered_frames
 from playwright.sync_api import sync_playwright
 
 from metrology.cli import main
 from metrology.options import MeasureOptions, prepare_measurement
 from metrology.pipeline import run_measurement
 from metrology.report import ReportError, render_report, write_report
-from metrology.synth import make_preset, render_background, render_frame
+from metrology.synth import make_preset
 
 SPEC = make_preset("large-angle", n_frames=5, scale_px_per_mm=6.0, strip_thickness_mm=0.7)
 #: A frame whose strip's lower part is painted over (flagged ``length_changed``,
@@ -31,16 +31,7 @@ CHROMIUM_ARGS = [
 
 
 def render_frames(folder: Path) -> Path:
-    background = render_background(SPEC)
-    images = []
-    for index in range(SPEC.n_frames):
-        image, truth = render_frame(SPEC, index, background=background)
-        if index == DAMAGED:
-            u, v = round(truth.tip_u_px), round(truth.tip_v_px)
-            image[v - 40 :, u - 30 :] = 235
-        images.append(image)
-    paths = write_frames(folder, images)
-    paths[UNREADABLE].write_bytes(b"not an image")
+    write_rendered_frames(folder, SPEC, painted_over=DAMAGED, unreadable=UNREADABLE)
     return folder
 
 
