@@ -4,11 +4,16 @@ Run ``uv run python -m benchmarks.throughput`` (``--help`` for the options). It
 renders the paper's scene at 1920x1080 (once; kept in ``--footage``) as a PNG
 sequence and as an MP4, then times in one run, for each format:
 
-* ``decode``: reading every frame and nothing else, on the same worker processes
-  and chunks as the measurement (the baseline the ratios are taken against);
+* ``decode``: reading every frame and nothing else, by the measurement's own
+  reading path (:func:`metrology.parallel.worker_frames`): the same worker
+  processes, chunks, seeks, warm-up frames and seek checksums, the source opened
+  and probed inside the timing as ``run_measurement``'s callers do (the baseline
+  the ratios are taken against);
 * ``straight``: the paper's published steps written plainly, one frame after the
   other in one thread (read, grey, 5x5 blur, threshold 120, contours, sort by
-  area, tip and angle);
+  area, tip and angle): ``cv2.setNumThreads(0)`` for OpenCV's own functions and
+  ``CAP_PROP_N_THREADS=1`` for the video decoder (FFmpeg would otherwise decode on
+  several threads);
 * ``paper`` and ``full``: ``run_measurement`` in each mode, writing its results.
 
 Each figure is frames over wall-clock seconds from start to the last row,
@@ -33,8 +38,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from metrology.frames import SEEK_MIN_FRAMES
 from metrology.options import MeasureOptions, prepare_measurement
-from metrology.parallel import CHUNK_FRAMES, worker_context
+from metrology.parallel import chunk_length, frame_digest, worker_context, worker_frames
 from metrology.pipeline import run_measurement
 from metrology.synth import make_preset, write_scene
 
@@ -61,27 +67,32 @@ def render_footage(folder: Path, n_frames: int) -> dict[str, Path]:
     return sources
 
 
-def _decode_chunks(source, worker: int, workers: int, chunk: int) -> int:
-    """Decode the chunks one worker would measure; the number of frames read."""
+def _decode_chunks(source, worker: int, workers: int, chunk: int, seek_gap) -> int:
+    """Read the frames one worker of the measurement reads (its chunks, the warm-up
+    frames, the seeks and their checksums); the number of its frames decoded."""
     cv2.setNumThreads(1)
+    check = seek_gap is not None and source.seekable
+    n = 0
+    for position, frame, mine in worker_frames(source, worker, workers, chunk, seek_gap=seek_gap):
+        if check and (not mine or (position + 1) % chunk == 0):
+            frame_digest(frame.image)
+        n += mine and frame.image is not None
+    return n
 
-    def mine(position: int) -> bool:
-        return (position // chunk) % workers == worker
 
-    return sum(frame.image is not None for _, frame in source.iter_positions(mine))
-
-
-def time_decode(source, workers: int) -> tuple[int, float]:
-    """Decode-only baseline on ``workers`` processes dealt the measurement's chunks."""
+def time_decode(location: Path, workers: int) -> tuple[int, float]:
+    """Decode-only baseline, by the measurement's reading path on ``workers`` processes."""
     start = time.perf_counter()
+    source = prepare_source(location)
     if workers == 1:
-        n = _decode_chunks(source, 0, 1, CHUNK_FRAMES)
+        n = sum(frame.image is not None for frame in source)
     else:
         from concurrent.futures import ProcessPoolExecutor
 
+        chunk = chunk_length(source, workers, seek_gap=SEEK_MIN_FRAMES)
         with ProcessPoolExecutor(workers, mp_context=worker_context()) as pool:
             jobs = [
-                pool.submit(_decode_chunks, source, w, workers, CHUNK_FRAMES)
+                pool.submit(_decode_chunks, source, w, workers, chunk, SEEK_MIN_FRAMES)
                 for w in range(workers)
             ]
             n = sum(job.result() for job in jobs)
@@ -111,7 +122,8 @@ def _straight_paper(image: np.ndarray, reference: dict) -> tuple[float, float] |
 
 
 def time_straight(location: Path) -> tuple[int, float]:
-    """The paper's steps, plainly, single-threaded, reading every frame."""
+    """The paper's steps, plainly, single-threaded (OpenCV and the video decoder
+    both on one thread), reading every frame."""
     cv2.setNumThreads(0)
     start = time.perf_counter()
     reference: dict = {}
@@ -121,7 +133,7 @@ def time_straight(location: Path) -> tuple[int, float]:
             _straight_paper(cv2.imread(str(path)), reference)
             n += 1
     else:
-        capture = cv2.VideoCapture(str(location))
+        capture = cv2.VideoCapture(str(location), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
         while True:
             ok, image = capture.read()
             if not ok:
@@ -270,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     for kind in args.formats.split(","):
         location = sources[kind]
         rows = {
-            "decode": Timing("decode", *time_decode(prepare_source(location), args.workers)),
+            "decode": Timing("decode", *time_decode(location, args.workers)),
             "straight": Timing("straight", *time_straight(location)),
             "paper": Timing("paper", *time_mode(location, "paper", args.workers)),
             "full": Timing("full", *time_mode(location, "full", args.workers)),

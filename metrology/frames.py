@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "SEEK_MIN_FRAMES",
     "Frame",
     "FrameSource",
     "RegionOfInterest",
@@ -47,6 +48,11 @@ __all__ = [
 IMAGE_EXTENSIONS = frozenset(
     {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".pgm", ".ppm", ".pbm", ".jp2"}
 )
+
+#: A video is sought (``CAP_PROP_POS_FRAMES``) rather than grabbed through when the
+#: next wanted frame is at least this far ahead: OpenCV's FFmpeg backend seeks to a
+#: key frame at least 16 frames before the target and decodes forward from there.
+SEEK_MIN_FRAMES = 48
 
 _GLOB_CHARACTERS = re.compile(r"[*?\[]")
 _DIGITS = re.compile(r"(\d+)")
@@ -209,11 +215,19 @@ class FrameSource:
         for _, frame in self.iter_positions():
             yield frame
 
+    @property
+    def seekable(self) -> bool:
+        """Whether :meth:`iter_positions` may seek in this source (a video whose
+        frame count is known). Whether a seek lands on the right frame is for the
+        caller to check (:mod:`metrology.parallel` compares overlapping frames)."""
+        return self.kind == "video" and self.frame_count is not None
+
     def iter_positions(
         self,
         wanted: Callable[[int], bool] | None = None,
         *,
         shape: tuple[int, ...] | None = None,
+        seek_gap: int | None = None,
     ) -> Iterator[tuple[int, Frame]]:
         """``(position, frame)`` for the frames of the selection, in order.
 
@@ -226,8 +240,18 @@ class FrameSource:
         shape : tuple of int, optional
             The image shape every frame must have; by default the first decoded
             frame's. A frame of another shape is an unreadable frame.
+        seek_gap : int, optional
+            In a :attr:`seekable` video, jump to the next wanted frame when it is
+            at least this many frames ahead (:data:`SEEK_MIN_FRAMES` is a good
+            value) instead of grabbing every frame on the way; only when
+            ``wanted`` is given, and never to the selection's first frame, which
+            is always reached by decoding. None never seeks.
         """
-        frames = self._iter_video(wanted) if self.kind == "video" else self._iter_files(wanted)
+        if self.kind == "video":
+            use = seek_gap is not None and self.seekable and wanted is not None
+            frames = self._iter_video(wanted, seek_gap=seek_gap if use else None)
+        else:
+            frames = self._iter_files(wanted)
         for position, frame in frames:
             if frame.image is not None:
                 if shape is None:
@@ -302,7 +326,19 @@ class FrameSource:
             if wanted is None or wanted(position):
                 yield position, self._read_file(index, self.files[index])
 
-    def _iter_video(self, wanted: Callable[[int], bool] | None) -> Iterator[tuple[int, Frame]]:
+    def _next_wanted(self, index: int, wanted: Callable[[int], bool]) -> int | None:
+        """The first source index >= ``index`` that is selected and wanted."""
+        end = self.frame_count if self.stop is None else min(self.stop, self.frame_count)
+        position = max(0, -(-(index - self.start) // self.step))
+        while self.start + position * self.step < end:
+            if wanted(position):
+                return self.start + position * self.step
+            position += 1
+        return None
+
+    def _iter_video(
+        self, wanted: Callable[[int], bool] | None, *, seek_gap: int | None = None
+    ) -> Iterator[tuple[int, Frame]]:
         capture = _open_video(self.location)
         name = Path(self.location).name
         try:
@@ -311,6 +347,15 @@ class FrameSource:
                 position, offset = divmod(index - self.start, self.step)
                 keep = index >= self.start and offset == 0
                 if not keep or (wanted is not None and not wanted(position)):
+                    if seek_gap is not None:
+                        target = self._next_wanted(index, wanted)
+                        if target is None:
+                            return
+                        # The selection's first frame is always reached by decoding.
+                        if target > self.start and target - index >= max(1, seek_gap):
+                            capture.set(cv2.CAP_PROP_POS_FRAMES, target)
+                            index = target
+                            continue
                     if not capture.grab():
                         return
                     index += 1

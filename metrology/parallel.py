@@ -9,11 +9,18 @@ first measuring the frame just before each chunk (a warm-up, not reported) so
 the chunk starts from the strip as the frame before left it. The parent reads
 the chunks back in order. The rows equal a single process's.
 
-Decoding happens in the workers too: image files are read only by the worker
-that measures them; a video is decoded by every worker (frames of other
-workers' chunks are only grabbed, not converted), which costs little beside the
-measurement. Each worker's queue holds at most two chunks, so memory stays flat
-however long the clip.
+Decoding happens in the workers too, each frame once (plus the warm-up
+frames): image files are read only by the worker that measures them; in a video
+whose length is known a worker seeks (``CAP_PROP_POS_FRAMES``) over the other
+workers' chunks, and chunks are longer (up to :data:`VIDEO_CHUNK_FRAMES`, one per
+worker on a short clip) since a seek decodes forward from the key frame before
+it. A seek is checked: the warm-up frame a worker decodes after it must equal,
+byte for byte, the last frame of the chunk before, which another worker decoded
+in sequence (by induction from frame 0). If it does not, the workers are
+stopped and the rest of the selection is measured here, decoding in sequence,
+so a codec whose seeking is not frame-exact gives the same rows, only slower.
+Each worker's queue holds at most two chunks (rows only, never images), so
+memory stays flat however long the clip.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import multiprocessing
 import os
 import queue as queue_module
 import traceback
+import zlib
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -31,10 +39,19 @@ if TYPE_CHECKING:
     from metrology.frames import FrameSource
     from metrology.pipeline import MeasuredFrame, MeasureSettings, References
 
-__all__ = ["CHUNK_FRAMES", "measure_in_parallel"]
+__all__ = [
+    "CHUNK_FRAMES",
+    "VIDEO_CHUNK_FRAMES",
+    "chunk_length",
+    "frame_digest",
+    "measure_in_parallel",
+    "worker_frames",
+]
 
 #: Consecutive frames a worker measures in one go.
 CHUNK_FRAMES = 32
+#: Longest chunk of a video that workers seek in (a seek costs some 20 decodes).
+VIDEO_CHUNK_FRAMES = 256
 #: Chunks a worker may have measured ahead of the parent.
 _QUEUE_CHUNKS = 2
 #: Thread-pool sizes set to one in the workers' environment.
@@ -57,6 +74,50 @@ def _portable(measured: MeasuredFrame) -> MeasuredFrame:
     return replace(measured, full=full, image=None)
 
 
+def chunk_length(source: FrameSource, workers: int, *, seek_gap: int | None) -> int:
+    """Frames per chunk: :data:`CHUNK_FRAMES`, or for a video that workers seek in,
+    an equal share of the selection up to :data:`VIDEO_CHUNK_FRAMES`."""
+    if seek_gap is None or not source.seekable or workers < 2:
+        return CHUNK_FRAMES
+    share = -(-len(source) // workers)
+    return max(CHUNK_FRAMES, min(VIDEO_CHUNK_FRAMES, share))
+
+
+def frame_digest(image: Any) -> int | None:
+    """A checksum of a decoded frame's bytes (None for an unreadable frame)."""
+    return None if image is None else zlib.crc32(memoryview(image).cast("B"))
+
+
+def worker_frames(
+    source: FrameSource,
+    worker: int,
+    workers: int,
+    chunk_frames: int,
+    *,
+    shape: tuple[int, ...] | None = None,
+    seek_gap: int | None = None,
+) -> Iterator[tuple[int, Any, bool]]:
+    """The frames one worker reads: ``(position, frame, mine)``, in order.
+
+    ``mine`` is False for the warm-up frame just before each of its chunks (after
+    the first). This is the reading path of the measurement, also timed alone by
+    the benchmark's decode baseline.
+    """
+
+    def mine(position: int) -> bool:
+        return (position // chunk_frames) % workers == worker
+
+    total = len(source) if source.frame_count is not None or source.kind != "video" else None
+
+    def wanted(position: int) -> bool:
+        # The frame before each of my chunks is measured to start it.
+        later = total is None or position + 1 < total
+        return mine(position) or (later and mine(position + 1))
+
+    for position, frame in source.iter_positions(wanted, shape=shape, seek_gap=seek_gap):
+        yield position, frame, mine(position)
+
+
 def _work(
     source: FrameSource,
     references: References,
@@ -64,41 +125,41 @@ def _work(
     worker: int,
     workers: int,
     chunk_frames: int,
+    seek_gap: int | None,
     out: Any,
 ) -> None:
-    """A worker: measure chunks ``worker, worker + workers, ...`` into ``out``."""
+    """A worker: measure chunks ``worker, worker + workers, ...`` into ``out``.
+
+    Each chunk goes with the digests of the warm-up frame decoded before it and of
+    its last frame, for the parent to check the seeks.
+    """
     import cv2
 
     from metrology.pipeline import FrameTracker, measure_frame
 
     cv2.setNumThreads(1)
     try:
-
-        def chunk_of(position: int) -> int:
-            return position // chunk_frames
-
-        def mine(position: int) -> bool:
-            return chunk_of(position) % workers == worker
-
-        def wanted(position: int) -> bool:
-            # The frame before each of my chunks is measured to start it.
-            return mine(position) or (position > 0 and mine(position + 1))
-
         shape = None if references.frame.image is None else references.frame.image.shape
+        check = seek_gap is not None and source.seekable
         tracker = FrameTracker()
         batch: list[MeasuredFrame] = []
-        current = None
-        for position, frame in source.iter_positions(wanted, shape=shape):
+        current = warm = first = last_image = None
+        for position, frame, is_mine in worker_frames(
+            source, worker, workers, chunk_frames, shape=shape, seek_gap=seek_gap
+        ):
             measured = measure_frame(frame, references, settings, tracker)
-            if not mine(position):
+            if not is_mine:
+                warm = frame_digest(frame.image) if check else None
                 continue
-            if current is not None and chunk_of(position) != current:
-                out.put(("chunk", batch))
-                batch = []
-            current = chunk_of(position)
+            chunk = position // chunk_frames
+            if chunk != current:
+                if batch:
+                    out.put(("chunk", (batch, first, frame_digest(last_image) if check else None)))
+                batch, first, warm, current = [], warm, None, chunk
             batch.append(_portable(measured))
+            last_image = frame.image
         if batch:
-            out.put(("chunk", batch))
+            out.put(("chunk", (batch, first, frame_digest(last_image) if check else None)))
         out.put(("done", None))
     except BaseException as error:  # pragma: no cover - reported through the parent
         out.put(("error", f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
@@ -127,7 +188,8 @@ def measure_in_parallel(
     settings: MeasureSettings,
     *,
     workers: int,
-    chunk_frames: int = CHUNK_FRAMES,
+    chunk_frames: int | None = None,
+    seek_gap: int | str | None = "auto",
 ) -> Iterator[MeasuredFrame]:
     """Measure the selection on ``workers`` processes; yield the frames in order.
 
@@ -137,8 +199,12 @@ def measure_in_parallel(
         As for :func:`~metrology.pipeline.measure_frames`.
     workers : int
         Worker processes (forked from a server that has imported the toolkit).
-    chunk_frames : int
-        Consecutive frames per chunk.
+    chunk_frames : int, optional
+        Consecutive frames per chunk; by default :func:`chunk_length`.
+    seek_gap : int, None or "auto"
+        Workers seek in a video over at least this many frames they do not
+        need (checked, see the module's notes); None: they grab through them;
+        "auto": :data:`~metrology.frames.SEEK_MIN_FRAMES`.
 
     Yields
     ------
@@ -150,6 +216,12 @@ def measure_in_parallel(
     WorkerError
         A worker failed or died; the frames yielded before stay valid.
     """
+    if seek_gap == "auto":
+        from metrology.frames import SEEK_MIN_FRAMES
+
+        seek_gap = SEEK_MIN_FRAMES
+    if chunk_frames is None:
+        chunk_frames = chunk_length(source, workers, seek_gap=seek_gap)
     if workers < 1 or chunk_frames < 1:
         raise MetrologyError(f"workers {workers}, chunk {chunk_frames}: expected >= 1 each")
     context = worker_context()
@@ -157,7 +229,7 @@ def measure_in_parallel(
     processes = [
         context.Process(
             target=_work,
-            args=(source, references, settings, w, workers, chunk_frames, queues[w]),
+            args=(source, references, settings, w, workers, chunk_frames, seek_gap, queues[w]),
             name=f"ipmc-measure-{w}",
             daemon=True,
         )
@@ -176,8 +248,9 @@ def measure_in_parallel(
                 os.environ.pop(name, None)
             else:
                 os.environ[name] = value
+    chunk = 0
     try:
-        chunk = 0
+        previous_last = None
         while True:
             w = chunk % workers
             kind, payload = _next(queues[w], processes[w])
@@ -185,7 +258,11 @@ def measure_in_parallel(
                 return
             if kind == "error":
                 raise WorkerError(f"worker {w} failed: {payload.strip().splitlines()[0]}")
-            yield from payload
+            batch, warm, last = payload
+            if chunk > 0 and warm != previous_last:
+                break  # the seek before this chunk did not land on the right frame
+            yield from batch
+            previous_last = last
             chunk += 1
     finally:
         for process in processes:
@@ -196,6 +273,22 @@ def measure_in_parallel(
         for q in queues:
             q.close()
             q.cancel_join_thread()
+    yield from _measure_from(source, references, settings, chunk * chunk_frames)
+
+
+def _measure_from(
+    source: FrameSource, references: References, settings: MeasureSettings, start: int
+) -> Iterator[MeasuredFrame]:
+    """Measure positions ``start, start + 1, ...`` here, decoding in sequence (after
+    a warm-up on the frame before), as one process would."""
+    from metrology.pipeline import FrameTracker, measure_frame
+
+    shape = None if references.frame.image is None else references.frame.image.shape
+    tracker = FrameTracker()
+    for position, frame in source.iter_positions(lambda p: p >= start - 1, shape=shape):
+        measured = measure_frame(frame, references, settings, tracker)
+        if position >= start:
+            yield _portable(measured)
 
 
 def _next(q: Any, process: Any) -> tuple[str, Any]:

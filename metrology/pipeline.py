@@ -35,7 +35,13 @@ from metrology.full import (
     measure_full_frame,
     monte_carlo_uncertainties,
 )
-from metrology.paper import PaperParameters, PaperReference, measure_paper_frame, paper_reference
+from metrology.paper import (
+    PaperParameters,
+    PaperReference,
+    PaperWindow,
+    measure_paper_frame_in_window,
+    paper_reference,
+)
 from metrology.results import CsvRowWriter, prepare_output_folder, write_json
 
 __all__ = [
@@ -262,10 +268,13 @@ class MeasuredFrame:
 @dataclass
 class FrameTracker:
     """What one frame hands to the next when a series is measured in order: the
-    strip's mask and box (full mode follows the strip and searches near it)."""
+    strip's mask and box (full mode follows the strip and searches near it), and
+    where paper mode found the circle and the strip (it looks there first; its
+    numbers do not depend on it)."""
 
     previous_mask: np.ndarray | None = None
     previous_window: Any = None
+    paper_window: PaperWindow | None = None
 
 
 def measure_frame(
@@ -286,8 +295,11 @@ def measure_frame(
     statuses, messages = [], []
     full_result = None
     if settings.uses_paper:
-        result = measure_paper_frame(
-            _image_of(frame, settings), references.paper, parameters=settings.paper
+        result, tracker.paper_window = measure_paper_frame_in_window(
+            _image_of(frame, settings),
+            references.paper,
+            parameters=settings.paper,
+            window=tracker.paper_window,
         )
         tip_u, tip_v = result.tip_px if result.tip_px is not None else (None, None)
         row.update(
