@@ -681,7 +681,10 @@ def _register_validate(subparsers) -> None:
         "--out",
         type=Path,
         default=Path("ipmc-validation"),
-        help="output folder (must not exist or be empty)",
+        help="output folder (must not exist or be empty, unless --overwrite)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an earlier validation in --out"
     )
     parser.add_argument("--frames", type=int, default=None, help="frames to render")
     parser.add_argument(
@@ -712,6 +715,7 @@ def _run_validate(args: argparse.Namespace) -> int:
             scale_px_per_mm=args.scale_px_per_mm,
             seed=args.seed,
             calibration_views=args.calibration_views,
+            overwrite=args.overwrite,
             on_step=step,
             on_frame=lambda: bar.update(),
         )

@@ -337,6 +337,7 @@ def run_validation(
     on_step: Callable[[str, int | None], None] | None = None,
     on_frame: Callable[[], None] | None = None,
     plot: bool = True,
+    overwrite: bool = False,
 ) -> ValidationReport:
     """Render a preset, calibrate its camera, measure both modes, compare with the truth.
 
@@ -357,6 +358,8 @@ def run_validation(
         Progress callbacks.
     plot : bool
         Write ``errors.png``.
+    overwrite : bool
+        Replace the results of an earlier validation in ``out_dir``.
 
     Returns
     -------
@@ -373,7 +376,7 @@ def run_validation(
 
     step = on_step or (lambda description, total: None)
     tick = on_frame or (lambda: None)
-    out_dir = prepare_output_folder(Path(out_dir), overwrite=False, marker="validation.txt")
+    out_dir = prepare_output_folder(Path(out_dir), overwrite=overwrite, marker="validation.txt")
     spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
     step(f"render {preset}", spec.n_frames)
     scene = write_scene(spec, out_dir / "scene", progress=lambda done, total: tick())
