@@ -2,7 +2,9 @@
 
 Run ``uv run python -m benchmarks.error_budget [--seeds N] [--frames I,J,...]``.
 It renders frames of the ``sweep`` preset (0 to 300 degrees) under N noise
-seeds: the noise, dust and splashes change, the shape does not. It measures
+seeds, 1 to N (seed 0 is the one ``ipmc validate`` uses, so what is derived here
+is checked there on other data): the noise, dust and splashes change, the shape
+does not. It measures
 them with the scene's true camera model, so calibration adds no error, against
 each seed's own reference frame. Then it prints, per quantity and frame:
 
@@ -15,6 +17,13 @@ For an honest u, the noise's std should be about u, with the bias small
 beside it. ``reference axis`` reports the reference frame's phi(0) against its
 ``u_phi0``; the true axis is vertical, phi(0) = 0. The clamp C's error is shown
 too, with its correlation with phi(0)'s.
+
+Last, the figures behind full mode's model terms (``metrology/full.py``), from
+the tip's error in pixels split along and across the true tip tangent:
+``END_COMMON_PX`` (the mean error, the same in every frame, per image
+coordinate), ``END_FRAME_PX`` (the RMS over shapes of the along-tangent bias
+left after it), ``ARC_END_MODEL_PX`` (the RMS arc length bias) and
+``AXIS_MODEL_RAD`` (the axis's bias).
 """
 
 from __future__ import annotations
@@ -48,15 +57,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seeds", type=int, default=12, help="noise seeds per frame")
     parser.add_argument(
-        "--frames", default="5,10,15,20,25,30", help="sweep frames (0-30, 10 degrees apart)"
+        "--frames",
+        default="1,3,5,7,9,11,13,15,17,19,21,23,25,27,29,30",
+        help="sweep frames (0-30, 10 degrees apart)",
     )
     args = parser.parse_args(argv)
     frames = [int(part) for part in args.frames.split(",")]
     errors = {(f, q): [] for f in frames for q in QUANTITIES}
     reported = {(f, q): [] for f in frames for q in QUANTITIES}
     axis, u_axis, clamp, u_clamp, theta = [], [], [], [], {}
-    for seed in range(args.seeds):
+    tip_px: dict[int, list[np.ndarray]] = {f: [] for f in frames}
+    arc_px: dict[int, list[float]] = {f: [] for f in frames}
+    for seed in range(1, args.seeds + 1):
         spec = make_preset("sweep", n_frames=31, seed=seed)
+        scale = spec.scale_px_per_mm_sample_plane
         background = render_background(spec)
         parameters = FullParameters(
             circle_offset_mm=spec.background_offset_mm,
@@ -76,10 +90,20 @@ def main(argv: list[str] | None = None) -> int:
             image, truth = render_frame(spec, frame, background=background)
             result = measure_full_frame(image, reference, parameters=parameters)
             theta[frame] = truth.theta_tip_deg
+            tip_px[frame].append(
+                scale
+                * np.array(
+                    [
+                        result.values["tip_x_mm"] - truth.tip_x_mm,
+                        result.values["tip_y_mm"] - truth.tip_y_mm,
+                    ]
+                )
+            )
+            arc_px[frame].append(scale * (result.values["arc_length_mm"] - truth.arc_length_mm))
             for name in QUANTITIES:
                 errors[frame, name].append(result.values[name] - getattr(truth, name))
                 reported[frame, name].append(result.values[f"{name}_u"])
-        print(f"seed {seed + 1}/{args.seeds} measured", file=sys.stderr)
+        print(f"seed {seed}/{args.seeds} measured", file=sys.stderr)
     print(f"{args.seeds} noise seeds, true camera model; error = measured - true")
     print(
         f"reference axis phi(0): mean {np.mean(axis):+.2e} rad, std {np.std(axis, ddof=1):.2e}, "
@@ -99,7 +123,56 @@ def main(argv: list[str] | None = None) -> int:
                 f"{name:24} {theta[frame]:6.0f} {e.mean():+11.5f} {e.std(ddof=1):11.5f} "
                 f"{u.mean():11.5f}"
             )
+    print()
+    print("pooled over frames and seeds:")
+    print(f"  {'quantity':24} {'rms error':>10} {'median u':>10} {'|e|<=U':>7} {'U/|e|':>6}")
+    for name in QUANTITIES:
+        e = np.abs(np.concatenate([errors[frame, name] for frame in frames]))
+        u = np.concatenate([reported[frame, name] for frame in frames])
+        print(
+            f"  {name:24} {np.sqrt(np.mean(e**2)):10.5f} {np.median(u):10.5f} "
+            f"{np.mean(e <= 2 * u):7.2f} {2 * np.median(u) / np.median(e):6.2f}"
+        )
+    print_end_model(frames, theta, tip_px, arc_px, float(np.mean(axis)))
     return 0
+
+
+def print_end_model(
+    frames: list[int],
+    theta_deg: dict[int, float],
+    tip_px: dict[int, list[np.ndarray]],
+    arc_px: dict[int, list[float]],
+    axis_bias_rad: float,
+) -> None:
+    """The model terms' figures: the tip's common offset, its shape-dependent bias
+    along the tip tangent, the arc length's bias and the axis's (all over seeds)."""
+    bias = np.array([np.mean(tip_px[f], axis=0) for f in frames])  # (F, 2), px
+    common = bias.mean(axis=0)
+    # The true tangent at the tip: the axis is vertical, so phi(L) = theta_tip.
+    phi = np.radians([theta_deg[f] for f in frames])
+    tangent = np.column_stack([np.sin(phi), np.cos(phi)])
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    along = np.sum((bias - common) * tangent, axis=1)
+    across = np.sum((bias - common) * normal, axis=1)
+    noise = np.array([np.std(tip_px[f], axis=0, ddof=1) for f in frames])
+    arc_bias = np.array([np.mean(arc_px[f]) for f in frames])
+    print()
+    print("model terms (px unless stated), from the tip's error against the true tip tangent:")
+    print(
+        f"  common offset (END_COMMON_PX): x {common[0]:+.4f}, y {common[1]:+.4f}; "
+        f"rms per coordinate {np.sqrt(np.mean(common**2)):.4f}"
+    )
+    print(
+        f"  shape-dependent bias after it, along the tangent (END_FRAME_PX): rms "
+        f"{np.sqrt(np.mean(along**2)):.4f}, max {np.abs(along).max():.4f}; across: rms "
+        f"{np.sqrt(np.mean(across**2)):.4f}"
+    )
+    print(f"  tip noise over seeds: rms std {np.sqrt(np.mean(noise**2)):.4f}")
+    print(
+        f"  arc length bias (ARC_END_MODEL_PX): rms {np.sqrt(np.mean(arc_bias**2)):.4f}, "
+        f"from {arc_bias.min():+.4f} to {arc_bias.max():+.4f}"
+    )
+    print(f"  reference axis bias (AXIS_MODEL_RAD): {axis_bias_rad:+.2e} rad")
 
 
 if __name__ == "__main__":
