@@ -32,6 +32,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from metrology.errors import MetrologyError
+from metrology.segmentation import pixel_indices
 
 __all__ = ["CenterlineError", "CenterlinePx", "extract_centerline", "skeleton_main_path"]
 
@@ -74,8 +75,45 @@ class CenterlinePx:
         return np.vstack([self.points_px, self.tip_px[None, :]])
 
 
+#: The 8 neighbours of a pixel in raster order (row, then column): for a pixel
+#: graph whose nodes are numbered in raster order, their node numbers increase in
+#: this order.
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+_NEIGHBOUR_WEIGHTS = np.array([np.hypot(dr, dc) for dr, dc in _NEIGHBOURS])
+
+
 def _pixel_graph(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
-    """8-connected graph of skeleton pixels; edge weights 1 or sqrt(2)."""
+    """8-connected graph of skeleton pixels; edge weights 1 or sqrt(2).
+
+    Nodes are the pixels in raster order. The matrix is built in compressed rows
+    directly, each row's neighbours in raster order: sorted, without duplicates,
+    the canonical form that assembling the edges as coordinates and converting
+    (:func:`_pixel_graph_reference`) gives.
+    """
+    rows, cols = pixel_indices(skeleton)
+    n = rows.size
+    # Each pixel's raster index in the image padded by one pixel (so that no
+    # neighbour wraps to another row): increasing with the node number, so a
+    # neighbour's node is found by bisection, not through an image of indices.
+    stride = skeleton.shape[1] + 2
+    key = (rows + 1) * stride + (cols + 1)
+    steps = np.array([dr * stride + dc for dr, dc in _NEIGHBOURS])
+    target = key[:, None] + steps[None, :]
+    found = np.searchsorted(key, target)
+    np.minimum(found, max(n - 1, 0), out=found)
+    linked = key[found] == target if n else np.zeros(target.shape, dtype=bool)
+    # 32-bit indices, as scipy's own conversion makes (and as the shortest-path
+    # search wants); 64-bit ones are checked and cast on every construction.
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.count_nonzero(linked, axis=1), out=indptr[1:])
+    weights = np.broadcast_to(_NEIGHBOUR_WEIGHTS, linked.shape)[linked]
+    indices = found[linked].astype(np.int32)
+    graph = sparse.csr_matrix((weights, indices, indptr), shape=(n, n))
+    return graph, np.column_stack([cols, rows]).astype(float)
+
+
+def _pixel_graph_reference(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """:func:`_pixel_graph` assembled from its edges as coordinates (for tests)."""
     rows, cols = np.nonzero(skeleton)
     index = -np.ones(skeleton.shape, dtype=np.int64)
     index[rows, cols] = np.arange(rows.size)
@@ -174,11 +212,21 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     start = int(
         np.argmin(np.hypot(coordinates[:, 0] - start_px[0], coordinates[:, 1] - start_px[1]))
     )
-    graph = _bridge_pieces(graph, coordinates, start)
+    # The graph is symmetric: searched as directed, each node's edges are scanned once
+    # instead of once more through the transpose, which changes no distance or
+    # predecessor (a second relaxation by an equal length does nothing).
     distances, predecessors = csgraph.dijkstra(
-        graph, directed=False, indices=start, return_predecessors=True
+        graph, directed=True, indices=start, return_predecessors=True
     )
     reachable = np.isfinite(distances)
+    if not reachable.all():
+        # The skeleton is in pieces (every pixel reachable means it is one piece, and
+        # bridging leaves one piece as it is).
+        graph = _bridge_pieces(graph, coordinates, start)
+        distances, predecessors = csgraph.dijkstra(
+            graph, directed=True, indices=start, return_predecessors=True
+        )
+        reachable = np.isfinite(distances)
     end = int(np.argmax(np.where(reachable, distances, -1.0)))
     links = predecessors.tolist()  # plain ints: walking a list beats indexing an array
     path = [end]
@@ -250,10 +298,55 @@ def _sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         return ndimage.map_coordinates(
             grey, [v.ravel(), u.ravel()], order=1, mode="nearest"
         ).reshape(u.shape)
-    u = np.clip(u, 0.0, width - 1.0)
-    v = np.clip(v, 0.0, height - 1.0)
+    if not (u.min() >= 0.0 and u.max() <= width - 1.0):
+        u = np.clip(u, 0.0, width - 1.0)
+    if not (v.min() >= 0.0 and v.max() <= height - 1.0):
+        v = np.clip(v, 0.0, height - 1.0)
+    return _sample_inside(grey, u, v)
+
+
+def _sample_inside(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`_sample` of points inside the image (``0 <= u <= W - 1``, ``0 <= v <= H - 1``).
+
+    The arithmetic is the reference's, operation for operation (the corners'
+    differences in the image's dtype, the interpolation in float64), done in place
+    on few temporaries: the cell's corner from ``floor`` (which is the truncation
+    for points inside), the other three corners read through shifted views of the
+    image instead of shifted indices.
+    """
+    height, width = grey.shape[:2]
     # The cell's top-left pixel; the last row and column use the cell before them
     # (with a fraction of 1), so every corner is inside the image.
+    u0 = np.floor(u)
+    v0 = np.floor(v)
+    np.minimum(u0, width - 2, out=u0)
+    np.minimum(v0, height - 2, out=v0)
+    corner = v0 * width
+    corner += u0
+    corner = corner.astype(np.intp)
+    flat = np.ascontiguousarray(grey).ravel()
+    top_left = np.take(flat, corner)
+    top_right = np.take(flat[1:], corner)
+    bottom_left = np.take(flat[width:], corner)
+    bottom_right = np.take(flat[width + 1 :], corner)
+    top_right -= top_left
+    bottom_right -= bottom_left
+    fu = np.subtract(u, u0, out=u0)
+    top = np.multiply(fu, top_right)
+    top += top_left
+    bottom = np.multiply(fu, bottom_right, out=fu)
+    bottom += bottom_left
+    bottom -= top
+    bottom *= np.subtract(v, v0, out=v0)
+    bottom += top
+    return bottom
+
+
+def _sample_reference(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`_sample` as first written (for tests of the fast path)."""
+    height, width = grey.shape[:2]
+    u = np.clip(u, 0.0, width - 1.0)
+    v = np.clip(v, 0.0, height - 1.0)
     u0 = np.minimum(u.astype(np.intp), width - 2)
     v0 = np.minimum(v.astype(np.intp), height - 2)
     fu, fv = u - u0, v - v0
@@ -264,6 +357,54 @@ def _sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     top = top_left + fu * (top_right - top_left)
     bottom = bottom_left + fu * (bottom_right - bottom_left)
     return top + fv * (bottom - top)
+
+
+def _sampling_image(levels: np.ndarray) -> np.ndarray:
+    """The image the profiles sample: the grey levels in float32, as the reference
+    samples them, or for integer levels that float32 holds exactly, in float64.
+
+    On integers below 2**24 the reference's float32 corner differences are exact,
+    so float64 gives every sample bit for bit, with no mixed-precision arithmetic.
+    """
+    if levels.dtype in (np.uint8, np.int8, np.uint16, np.int16):
+        return levels.astype(np.float64)
+    return np.asarray(levels, dtype=np.float32)
+
+
+def _profiles_inside(u: np.ndarray, v: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Whether each profile (a row of ``u``, ``v``, monotonic along it) lies inside
+    the image: the test of every sample, made on the two end samples."""
+    u_first, u_last, v_first, v_last = u[:, 0], u[:, -1], v[:, 0], v[:, -1]
+    inside = np.minimum(u_first, u_last) >= 0
+    inside &= np.minimum(v_first, v_last) >= 0
+    inside &= np.maximum(u_first, u_last) <= width - 1
+    inside &= np.maximum(v_first, v_last) <= height - 1
+    return inside
+
+
+def _columns(selected: np.ndarray) -> slice | np.ndarray:
+    """Columns picked by a boolean mask, as a slice when they are one run (a view
+    instead of a copy)."""
+    index = np.flatnonzero(selected)
+    if index.size and index[-1] - index[0] + 1 == index.size:
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
+
+
+def _row_medians(values: np.ndarray, columns: slice | np.ndarray) -> np.ndarray:
+    """``np.median(values[:, columns], axis=1)`` for short rows: one sort of the rows.
+
+    The median of an even count is the mean of the middle two, ``(a + b) / 2``, as
+    numpy's; a row holding NaN falls back to numpy (whose median is NaN).
+    """
+    part = np.sort(values[:, columns], axis=1)
+    count = part.shape[1]
+    if count == 0 or np.isnan(part[:, -1]).any():
+        return np.median(values[:, columns], axis=1)
+    half = count // 2
+    if count % 2:
+        return part[:, half]
+    return (part[:, half - 1] + part[:, half]) / 2
 
 
 def _darkness_profiles(
@@ -282,6 +423,71 @@ def _profile_centres(
     profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centre of each across-strip grey profile: the midpoint of its two half-level edges.
+
+    Each side's background level is the median of that side's outer samples, so a
+    soft shadow or an illumination gradient on one side moves neither edge: each
+    edge is where the profile crosses halfway between the strip's darkest level and
+    that side's own background.
+
+    Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
+    found. The numbers of :func:`_profile_centres_reference`, with the columns each
+    step can use cut out as views.
+    """
+    n_profiles, n_samples = profiles.shape
+    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    left_outer = outer & (offsets < 0)
+    right_outer = outer & (offsets > 0)
+    if not left_outer.any() or not right_outer.any():
+        left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
+    background_left = _row_medians(profiles, _columns(left_outer))
+    background_right = _row_medians(profiles, _columns(right_outer))
+    inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
+    inner_index = np.flatnonzero(inner)
+    lowest = inner_index[np.argmin(profiles[:, _columns(inner)], axis=1)]
+    rows = np.arange(n_profiles)
+    level = profiles[rows, lowest]
+    half_left = 0.5 * (background_left + level)
+    half_right = 0.5 * (background_right + level)
+    # Left edge: the last sample left of the minimum that is at or above half level;
+    # no minimum lies right of the last inner sample, so only the columns before it
+    # can hold one.
+    split = max(int(lowest.max()), 1)
+    above_left = profiles[:, :split] >= half_left[:, None]
+    above_left &= np.arange(split) < lowest[:, None]
+    k_left = split - 1 - np.argmax(above_left[:, ::-1], axis=1)
+    has_left = above_left[rows, k_left]  # argmax gives the first column when none is
+    k_left = np.where(has_left, k_left, 0)
+    # Right edge: the first sample right of the minimum at or above half level.
+    split = min(int(lowest.min()) + 1, n_samples - 1)
+    above_right = profiles[:, split:] >= half_right[:, None]
+    above_right &= np.arange(split, n_samples) > lowest[:, None]
+    k_right = np.argmax(above_right, axis=1)
+    has_right = above_right[rows, k_right]
+    k_right = np.where(has_right, split + k_right, n_samples - 1)
+    step = offsets[1] - offsets[0]
+
+    def crossing(k_outer: np.ndarray, k_inner: np.ndarray, half: np.ndarray) -> np.ndarray:
+        a, b = profiles[rows, k_outer], profiles[rows, k_inner]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fraction = np.where(a != b, (a - half) / (a - b), 0.5)
+        return offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
+
+    k_left_inner = np.minimum(k_left + 1, n_samples - 1)
+    k_right_inner = np.maximum(k_right - 1, 0)
+    edge_left = crossing(k_left, k_left_inner, half_left)
+    edge_right = crossing(k_right, k_right_inner, half_right)
+    contrast = np.minimum(background_left, background_right) - level
+    good = has_left & has_right & (contrast > 0)
+    centre = np.where(good, 0.5 * (edge_left + edge_right), 0.0)
+    return centre, good
+
+
+def _profile_centres_reference(
+    profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_profile_centres` as first written (for tests of the fast one).
+
+    Centre of each across-strip grey profile: the midpoint of its two half-level edges.
 
     Each side's background level is the median of that side's outer samples, so a
     soft shadow or an illumination gradient on one side moves neither edge: each
@@ -333,9 +539,55 @@ def _profile_centres(
 
 
 def _background_level(grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> float:
-    """Median grey level in a band just outside the strip."""
+    """Median grey level in a band just outside the strip.
+
+    The numbers of :func:`_background_level_reference` on ``grey`` in float32 (as
+    :func:`extract_centerline` first converted it). The band is found in the
+    mask's bounding box grown by the band's width only (it cannot reach farther),
+    from one distance transform; the median of 8-bit levels is read off their
+    histogram.
+    """
     grow = max(int(np.ceil(thickness_px)) + 3, 4)
-    # Iterated 3x3 cross dilations (a diamond), as scipy.ndimage.binary_dilation's.
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return float(np.percentile(np.asarray(grey, dtype=np.float32), 90))
+    cols = np.flatnonzero(mask.any(axis=0))
+    height, width = mask.shape
+    box = (
+        slice(max(int(rows[0]) - grow, 0), min(int(rows[-1]) + grow + 1, height)),
+        slice(max(int(cols[0]) - grow, 0), min(int(cols[-1]) + grow + 1, width)),
+    )
+    # The reference's iterated 3x3 cross dilations (a diamond) grow the mask to the
+    # pixels within a city-block distance: one exact L1 distance transform gives
+    # both. Nothing outside the image (or the box) is a source, and the box holds
+    # every pixel within ``grow`` of the mask, so it changes nothing.
+    piece = mask[box]
+    background = (np.logical_not(piece) if piece.dtype == bool else piece == 0).view(np.uint8)
+    distance = cv2.distanceTransform(background, cv2.DIST_L1, 3)
+    band = distance <= grow
+    band &= distance > max(grow // 2, 2)
+    if not band.any():
+        return float(np.percentile(np.asarray(grey, dtype=np.float32), 90))
+    if grey.dtype == np.uint8:
+        return _median_of_bytes(grey[box][band])
+    return float(np.median(np.asarray(grey[box][band], dtype=np.float32)))
+
+
+def _median_of_bytes(values: np.ndarray) -> float:
+    """``float(np.median(values))`` of uint8 values, from their histogram.
+
+    An even count's median is the mean of the middle two, exact for 8-bit levels.
+    """
+    count = values.size
+    cumulative = np.cumsum(np.bincount(values, minlength=256))
+    low = int(np.searchsorted(cumulative, (count - 1) // 2, side="right"))
+    high = int(np.searchsorted(cumulative, count // 2, side="right"))
+    return (low + high) / 2
+
+
+def _background_level_reference(grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> float:
+    """:func:`_background_level` as first written (for tests)."""
+    grow = max(int(np.ceil(thickness_px)) + 3, 4)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     mask8 = mask.astype(np.uint8)
     outer = cv2.dilate(mask8, cross, iterations=grow).astype(bool)
@@ -381,11 +633,13 @@ def extract_centerline(
     CenterlineError
         The mask yields no usable path.
     """
-    grey = np.asarray(grey, dtype=np.float32)
+    levels = np.asarray(grey)
+    sampled = _sampling_image(levels)
     path = skeleton_main_path(mask, clamp_px)
     path_length = float(np.hypot(*np.diff(path, axis=0).T).sum())
-    thickness = float(mask.sum()) / max(path_length + 1.0, 1.0)
-    background = _background_level(grey, mask, thickness)
+    area = np.count_nonzero(mask) if mask.dtype == bool else mask.sum()
+    thickness = float(area) / max(path_length + 1.0, 1.0)
+    background = _background_level(levels, mask, thickness)
 
     # The skeleton's last ~thickness pixels may fork into the tip's corners: drop them,
     # and the first pixels too (the clamp end is joined to C directly).
@@ -399,15 +653,21 @@ def extract_centerline(
         smooth = _smooth(points, window)
         tangents = _tangents(smooth)
         normals = np.column_stack([-tangents[:, 1], tangents[:, 0]])
-        u = smooth[:, 0, None] + offsets[None, :] * normals[:, 0, None]
-        v = smooth[:, 1, None] + offsets[None, :] * normals[:, 1, None]
-        shift, good = _profile_centres(_sample(grey, u, v), offsets, thickness, blur_sigma_px)
+        u = np.multiply(offsets[None, :], normals[:, 0, None])
+        u += smooth[:, 0, None]
+        v = np.multiply(offsets[None, :], normals[:, 1, None])
+        v += smooth[:, 1, None]
         # A profile that leaves the image reads repeated border pixels, not the strip
         # (a strip entering the top edge at a slant): such points are dropped, and the
-        # clamp end is joined to C over the gap.
-        height, width = grey.shape[:2]
-        inside = (u.min(axis=1) >= 0) & (v.min(axis=1) >= 0)
-        inside &= (u.max(axis=1) <= width - 1) & (v.max(axis=1) <= height - 1)
+        # clamp end is joined to C over the gap. Along a profile u and v are monotonic
+        # in the offset (rounding keeps that), so its ends are its extremes.
+        height, width = levels.shape[:2]
+        inside = _profiles_inside(u, v, width, height)
+        if inside.all() and height >= 2 and width >= 2:
+            samples = _sample_inside(sampled, u, v)
+        else:
+            samples = _sample(sampled, u, v)
+        shift, good = _profile_centres(samples, offsets, thickness, blur_sigma_px)
         if (good & inside).sum() >= 3:
             good &= inside
         points = smooth + shift[:, None] * normals
@@ -415,7 +675,7 @@ def extract_centerline(
     smooth = _smooth(points, window)
     across = float(np.sqrt(np.mean(np.sum((points - smooth) ** 2, axis=1))))
 
-    tip, u_tip = _find_tip(grey, points, offsets, background, thickness, blur_sigma_px)
+    tip, u_tip = _find_tip(sampled, points, offsets, background, thickness, blur_sigma_px)
     clamp = np.asarray(clamp_px, dtype=float)
     # Join C to the body: drop body points above the top edge side of C.
     start = 0

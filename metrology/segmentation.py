@@ -31,6 +31,18 @@ class ClampNotFoundError(MetrologyError):
     """No strip enters the image at its top edge; the clamp must be given."""
 
 
+def pixel_indices(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of a 2D array's nonzero pixels, in raster order.
+
+    The same arrays as ``np.nonzero(mask)``, several times faster (numpy's
+    two-dimensional nonzero builds its indices element by element; the flat one
+    does not).
+    """
+    if mask.ndim != 2 or mask.shape[1] == 0:
+        return np.nonzero(mask)
+    return np.divmod(np.flatnonzero(mask), mask.shape[1])
+
+
 def auto_threshold(grey: np.ndarray) -> float:
     """Automatic threshold: midway between the two classes of Otsu's split.
 
@@ -122,6 +134,51 @@ def find_clamp(dark: np.ndarray, *, min_run_px: int = 2) -> tuple[float, float]:
     return (float(starts[best] + stops[best] - 1) / 2.0, -0.5)
 
 
+def _components(dark: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """8-connected components of a uint8 image: labels and, for each label,
+    ``[left, top, width, height, area]``.
+
+    The labels and the components' rows of ``cv2.connectedComponentsWithStats``
+    (row 0, the background, is left zero: nothing reads it). OpenCV's statistics
+    pass costs several times its labelling; here they come from the few dark
+    pixels only, grouped by label.
+    """
+    count, labels = cv2.connectedComponents(dark, connectivity=8)
+    stats = np.zeros((count, 5), dtype=np.int32)
+    points = cv2.findNonZero(dark)  # (column, row) pairs, in raster order
+    if points is None:
+        return labels, stats
+    points = points.reshape(-1, 2)
+    cols, rows = points[:, 0], points[:, 1]
+    label = labels.ravel()[rows.astype(np.intp) * labels.shape[1] + cols]
+    order = np.argsort(label, kind="stable")
+    label, rows, cols = label[order], rows[order], cols[order]
+    starts = np.flatnonzero(np.concatenate(([True], label[1:] != label[:-1])))
+    which = label[starts]
+    left, right = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
+    top, bottom = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
+    stats[which, cv2.CC_STAT_LEFT] = left
+    stats[which, cv2.CC_STAT_TOP] = top
+    stats[which, cv2.CC_STAT_WIDTH] = right - left + 1
+    stats[which, cv2.CC_STAT_HEIGHT] = bottom - top + 1
+    stats[which, cv2.CC_STAT_AREA] = np.diff(np.append(starts, label.size))
+    return labels, stats
+
+
+def _component_mask(labels: np.ndarray, stats: np.ndarray, label: int) -> np.ndarray:
+    """``labels == label``, compared only inside the component's bounding box."""
+    mask = np.zeros(labels.shape, dtype=bool)
+    box = _union_box(stats, {label})
+    mask[box] = labels[box] == label
+    return mask
+
+
+def _union_box(stats: np.ndarray, labels: set[int]) -> tuple[slice, slice]:
+    """Rows and columns of the bounding box of the components ``labels``."""
+    x, y, w, h = (stats[sorted(labels), k] for k in range(4))
+    return slice(int(y.min()), int((y + h).max())), slice(int(x.min()), int((x + w).max()))
+
+
 def _others_near(stats: np.ndarray, label: int, distance_px: float) -> bool:
     """Whether any other component's bounding box comes within ``distance_px`` of
     the bounding box of component ``label`` (stats of connectedComponentsWithStats)."""
@@ -141,7 +198,7 @@ def _component_at(labels: np.ndarray, point: tuple[float, float], radius_px: flo
     u0, u1 = max(int(np.floor(u)) - r, 0), min(int(np.ceil(u)) + r + 1, width)
     v0, v1 = max(int(np.floor(v)) - r, 0), min(int(np.ceil(v)) + r + 1, height)
     window = labels[v0:v1, u0:u1]
-    rows, cols = np.nonzero(window)
+    rows, cols = pixel_indices(window)
     if rows.size == 0:
         return 0
     distance = np.hypot(cols + u0 - u, rows + v0 - v)
@@ -160,7 +217,7 @@ def _far_end(mask: np.ndarray, start_px: tuple[float, float]) -> np.ndarray:
     clamp = start_px
     from skimage.graph import MCP_Geometric
 
-    rows, cols = np.nonzero(mask)
+    rows, cols = pixel_indices(mask)
     v0, u0 = rows.min(), cols.min()
     window = mask[v0 : rows.max() + 1, u0 : cols.max() + 1]
     local = np.column_stack([rows - v0, cols - u0])
@@ -209,7 +266,7 @@ def segment_strip(
         No dark component at the clamp.
     """
     dark = np.ascontiguousarray(dark, dtype=np.uint8)
-    _count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    labels, stats = _components(dark)
     first = _component_at(labels, (clamp_px[0], max(clamp_px[1], 0.0)), clamp_radius_px)
     if first == 0:
         raise MetrologyError(
@@ -218,7 +275,7 @@ def segment_strip(
     chosen = {first}
     passed: set[int] = set()  # dust or blobs beside the end: looked at, not joined
     ambiguous = False
-    mask = labels == first
+    mask = _component_mask(labels, stats, first)
     # Join fragments that continue the strip beyond small gaps, nearest first; a speck
     # in the gap does not stop the search for the fragment beyond it.
     end = (
@@ -237,8 +294,8 @@ def segment_strip(
         if stats[candidate, cv2.CC_STAT_AREA] < min_fragment_px:
             passed.add(candidate)
             continue
-        fragment = labels == candidate
-        rows_f, cols_f = np.nonzero(fragment)
+        fragment = _component_mask(labels, stats, candidate)
+        rows_f, cols_f = pixel_indices(fragment)
         reach_fragment = np.hypot(cols_f - clamp_px[0], rows_f - clamp_px[1]).max()
         reach_strip = np.hypot(end[0] - clamp_px[0], end[1] - clamp_px[1])
         if reach_fragment <= reach_strip:
@@ -257,14 +314,15 @@ def segment_strip(
         if rivals:
             candidate, decided = _follow(labels, [candidate, *rivals], previous_mask)
             ambiguous = ambiguous or not decided
-            fragment = labels == candidate
+            fragment = _component_mask(labels, stats, candidate)
         chosen.add(candidate)
         mask |= fragment
         # The strip now ends where the joined piece does, along the piece.
         end = _far_end(fragment, (float(end[0]), float(end[1])))
     height, width = mask.shape
     touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
-    has_hole = _has_hole(mask)
+    box = _union_box(stats, chosen)
+    has_hole = _has_hole(mask, box=box)
     return StripMask(
         mask=mask,
         n_fragments=len(chosen),
@@ -324,7 +382,7 @@ def _continuations(
     for label in np.unique(window):
         if label == 0 or label in excluded or stats[label, cv2.CC_STAT_AREA] < min_fragment_px:
             continue
-        rows, cols = np.nonzero(labels == label)
+        rows, cols = pixel_indices(labels == label)
         near = np.hypot(cols - u, rows - v).min() <= max_gap_px + 1.0
         leads = np.hypot(cols - clamp_px[0], rows - clamp_px[1]).max() > reach_strip
         if near and leads:
@@ -332,17 +390,25 @@ def _continuations(
     return rivals
 
 
-def _has_hole(mask: np.ndarray) -> bool:
+def _has_hole(mask: np.ndarray, *, box: tuple[slice, slice] | None = None) -> bool:
     """Whether ``mask`` encloses background: pixels of the background not connected
-    (4-connected, as ``scipy.ndimage.binary_fill_holes``) to the image's border."""
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
-        return False
-    cols = np.flatnonzero(mask.any(axis=0))
+    (4-connected, as ``scipy.ndimage.binary_fill_holes``) to the image's border.
+
+    ``box``, the mask's bounding box when known, saves finding it.
+    """
+    if box is None:
+        rows = np.flatnonzero(mask.any(axis=1))
+        if rows.size == 0:
+            return False
+        cols = np.flatnonzero(mask.any(axis=0))
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
     # The mask's bounding box with one pixel of background around it: background
     # outside the box reaches the border anyway.
-    box = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
-    background = np.pad(~box, 1, constant_values=True).astype(np.uint8)
+    box = mask[box]
+    background = np.ones((box.shape[0] + 2, box.shape[1] + 2), np.uint8)
+    background[1:-1, 1:-1] = box == 0
     reached = np.zeros((background.shape[0] + 2, background.shape[1] + 2), np.uint8)
-    cv2.floodFill(background, reached, (0, 0), 2, flags=4)
-    return bool(np.any(background == 1))
+    # The fill repaints the background reached from the border and returns its area:
+    # any background pixel left over is enclosed.
+    filled, *_ = cv2.floodFill(background, reached, (0, 0), 2, flags=4)
+    return filled < background.size - np.count_nonzero(box)
