@@ -21,14 +21,17 @@ too, with its correlation with phi(0)'s.
 Last, the figures behind full mode's model terms (``metrology/full.py``), from
 the tip's error in pixels split along and across the true tip tangent:
 ``END_COMMON_PX`` (the mean error, the same in every frame, per image
-coordinate), ``END_FRAME_PX`` (the RMS over shapes of the along-tangent bias
-left after it), ``ARC_END_MODEL_PX`` (the RMS arc length bias) and
-``AXIS_MODEL_RAD`` (the axis's bias).
+coordinate), ``END_SHAPE_PX`` (the RMS over shapes of the along-tangent bias
+left after it) and ``END_SHAPE_CORRELATION_DEG`` (how fast it changes with the
+bending angle), ``END_NOISE_PX`` (the tip's scatter over noise seeds),
+``ARC_END_MODEL_PX`` (the RMS arc length bias) and ``AXIS_MODEL_RAD`` (the
+axis's bias).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 import numpy as np
@@ -36,6 +39,11 @@ import numpy as np
 from metrology.full import FullParameters, full_reference, measure_full_frame
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
+
+#: A Gaussian's standard deviation over its median absolute value: the "robust"
+#: figures below estimate a deviation this way, which a few large biases do not
+#: inflate as they do an RMS.
+ROBUST = 1.4826
 
 QUANTITIES = (
     "theta_tip_deg",
@@ -155,6 +163,10 @@ def print_end_model(
     along = np.sum((bias - common) * tangent, axis=1)
     across = np.sum((bias - common) * normal, axis=1)
     noise = np.array([np.std(tip_px[f], axis=0, ddof=1) for f in frames])
+    # The tip's scatter about each shape's mean, along the tangent, pooled.
+    scatter = np.concatenate(
+        [(np.asarray(tip_px[f]) - np.mean(tip_px[f], axis=0)) @ t for f, t in zip(frames, tangent)]
+    )
     arc_bias = np.array([np.mean(arc_px[f]) for f in frames])
     print()
     print("model terms (px unless stated), from the tip's error against the true tip tangent:")
@@ -163,13 +175,28 @@ def print_end_model(
         f"rms per coordinate {np.sqrt(np.mean(common**2)):.4f}"
     )
     print(
-        f"  shape-dependent bias after it, along the tangent (END_FRAME_PX): rms "
-        f"{np.sqrt(np.mean(along**2)):.4f}, max {np.abs(along).max():.4f}; across: rms "
+        f"  shape-dependent bias after it, along the tangent (END_SHAPE_PX): rms "
+        f"{np.sqrt(np.mean(along**2)):.4f}, robust {ROBUST * np.median(np.abs(along)):.4f}, "
+        f"max {np.abs(along).max():.4f}; across: rms "
         f"{np.sqrt(np.mean(across**2)):.4f}"
     )
-    print(f"  tip noise over seeds: rms std {np.sqrt(np.mean(noise**2)):.4f}")
+    # How fast the along-tangent bias changes with the shape: its correlation
+    # between neighbouring measured shapes (uncentred: the model's bias has mean 0),
+    # as a decay length in bending angle.
+    spacing = np.diff([theta_deg[f] for f in frames])
+    neighbours = float(np.sum(along[1:] * along[:-1]) / np.sum(along**2))
+    length = -float(np.median(spacing)) / math.log(neighbours) if 0 < neighbours < 1 else math.inf
+    print(
+        f"  its correlation between shapes {np.median(spacing):.0f} degrees apart: "
+        f"{neighbours:.2f}, a decay length (END_SHAPE_CORRELATION_DEG) of {length:.0f} degrees"
+    )
+    print(
+        f"  tip noise over seeds (END_NOISE_PX): rms std {np.sqrt(np.mean(noise**2)):.4f}; "
+        f"robust {ROBUST * np.median(np.abs(scatter)):.4f}"
+    )
     print(
         f"  arc length bias (ARC_END_MODEL_PX): rms {np.sqrt(np.mean(arc_bias**2)):.4f}, "
+        f"robust {ROBUST * np.median(np.abs(arc_bias)):.4f}, "
         f"from {arc_bias.min():+.4f} to {arc_bias.max():+.4f}"
     )
     print(f"  reference axis bias (AXIS_MODEL_RAD): {axis_bias_rad:+.2e} rad")

@@ -132,7 +132,8 @@ class FullReference:
     u_clamp_px : float
         Standard uncertainty of C (each coordinate).
     phi0_rad : float
-        Tangent angle of the reference strip at the clamp (the reference axis).
+        Tangent angle of the reference strip at the clamp (the reference axis;
+        see :func:`reference_axis`).
     u_phi0_rad : float
         Its standard uncertainty.
     tip0_mm : (2,) ndarray
@@ -152,6 +153,8 @@ class FullReference:
     length0_mm : float
         The reference strip's arc length: a frame whose strip is much longer or
         shorter is flagged (the strip does not stretch).
+    axis_method, axis_stretch_mm : str, float
+        How the axis was found (:class:`ReferenceAxis`).
     plane_converter : callable or None
         Undistorted pixels to sample-plane mm through a plane board's homography
         (:mod:`metrology.plane`); None converts with the scale.
@@ -173,6 +176,8 @@ class FullReference:
     tip0_draws_mm: np.ndarray | None = field(default=None, repr=False)
     plane_converter: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
     length0_mm: float = 0.0
+    axis_method: str = "spline"
+    axis_stretch_mm: float = 0.0
 
     def points_to_mm(self, points_px: np.ndarray) -> np.ndarray:
         """Sample-plane mm of frame pixels (lens-corrected, relative to C)."""
@@ -197,6 +202,8 @@ class FullReference:
             "u_clamp_px": self.u_clamp_px,
             "reference_axis_deg": math.degrees(self.phi0_rad),
             "u_reference_axis_deg": math.degrees(self.u_phi0_rad),
+            "reference_axis_method": self.axis_method,
+            "reference_axis_stretch_mm": self.axis_stretch_mm,
             "tip0_mm": self.tip0_mm.tolist(),
             "u_calibration_px": self.u_calibration_px,
             # The detection in the frame's own (distorted, cropped) pixels, for overlays.
@@ -272,12 +279,19 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 class _GreyFrame:
     """A frame whose grey levels are converted window by window, when asked for:
-    a time series only ever looks near the strip."""
+    a time series only ever looks near the strip.
+
+    The last window converted is kept: a window inside it (the centerline's, inside
+    the search window) is a view of it, not converted again. The conversion is
+    pixel by pixel, so a view holds the same grey levels.
+    """
 
     def __init__(self, image: np.ndarray) -> None:
         self._image = image
         self.shape = image.shape[:2]
         self._whole: np.ndarray | None = image if image.ndim == 2 else None
+        self._window: tuple[int, int, int, int] | None = None
+        self._window_grey: np.ndarray | None = None
 
     def __getitem__(self, slices: tuple[slice, slice]) -> np.ndarray:
         if self._whole is not None:
@@ -285,7 +299,16 @@ class _GreyFrame:
         if slices == (slice(0, self.shape[0]), slice(0, self.shape[1])):
             self._whole = _grey(self._image)
             return self._whole
-        return cv2.cvtColor(self._image[slices], cv2.COLOR_BGR2GRAY)
+        rows, cols = slices
+        if self._window is not None:
+            v0, v1, u0, u1 = self._window
+            if v0 <= rows.start and rows.stop <= v1 and u0 <= cols.start and cols.stop <= u1:
+                return self._window_grey[
+                    rows.start - v0 : rows.stop - v0, cols.start - u0 : cols.stop - u0
+                ]
+        grey = cv2.cvtColor(self._image[slices], cv2.COLOR_BGR2GRAY)
+        self._window, self._window_grey = (rows.start, rows.stop, cols.start, cols.stop), grey
+        return grey
 
 
 def _circle_disc(
@@ -315,6 +338,21 @@ def _circle_disc(
     return disc.astype(bool)
 
 
+def _circle_near(circle: CircleDetection, margin_px: float, window: Window) -> bool:
+    """Whether the circle's ellipse grown by ``margin_px`` may cover a pixel of
+    ``window``: False when the square around it (its larger semi-axis, the margin
+    and a pixel of rounding) misses the window, so that :func:`_circle_disc` would
+    draw nothing there."""
+    reach = max(circle.semi_axes_px) + margin_px + 2.0
+    u, v = circle.centre_px
+    return bool(
+        u + reach >= window.u0
+        and u - reach <= window.u1 - 1
+        and v + reach >= window.v0
+        and v - reach <= window.v1 - 1
+    )
+
+
 #: Largest gap across which a fragment continues the strip, px (``segment_strip``).
 SEGMENT_MAX_GAP_PX = 6.0
 
@@ -338,6 +376,10 @@ def _touches_circle(
     ``mask`` may be a window of the frame whose top-left pixel is ``origin``.
     """
     if circle is None:
+        return False
+    u, v = origin
+    window = Window(v, v + mask.shape[0], u, u + mask.shape[1])
+    if not _circle_near(circle, CIRCLE_MARGIN_PX + 2.0, window):
         return False
     ring = _circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX + 2.0, origin)
     ring &= ~_circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX, origin)
@@ -394,12 +436,20 @@ class Window:
             max(self.u1, other.u1),
         )
 
+    def intersection(self, other: Window) -> Window | None:
+        """The rectangle both cover (None when they do not overlap)."""
+        v0, v1 = max(self.v0, other.v0), min(self.v1, other.v1)
+        u0, u1 = max(self.u0, other.u0), min(self.u1, other.u1)
+        return Window(v0, v1, u0, u1) if v0 < v1 and u0 < u1 else None
+
     def is_whole(self, shape: tuple[int, ...]) -> bool:
         return self == Window.whole(shape)
 
 
-#: Blur radius of :func:`_dark_mask` (sigma 0.8: a 7-tap kernel) plus one, px.
-_DARK_BLUR_PAD_PX = 4
+#: Blur radius of :func:`_dark_mask` (sigma 0.8: a 7-tap kernel for 8-bit images), px.
+_DARK_BLUR_RADIUS_PX = 3
+#: That radius plus one, px.
+_DARK_BLUR_PAD_PX = _DARK_BLUR_RADIUS_PX + 1
 
 
 def _dark_in_window(
@@ -414,13 +464,78 @@ def _dark_in_window(
     the whole frame's dark mask cut to the window, pixel for pixel.
     """
     padded = window.grown(_DARK_BLUR_PAD_PX, grey.shape)
-    blurred = cv2.GaussianBlur(grey[padded.slices], (0, 0), 0.8)
-    top, left = window.v0 - padded.v0, window.u0 - padded.u0
-    dark = blurred[top : top + window.v1 - window.v0, left : left + window.u1 - window.u0]
-    dark = dark < threshold
-    if circle is not None:
+    source = grey[padded.slices]
+    if source.dtype == np.uint8:
+        dark = _dark_near_darker(source, padded, threshold, window, grey.shape)
+    else:
+        dark = _cut(cv2.GaussianBlur(source, (0, 0), 0.8), padded, window) < threshold
+    if circle is not None and _circle_near(circle, CIRCLE_MARGIN_PX, window):
         dark &= ~_circle_disc(dark.shape, circle, CIRCLE_MARGIN_PX, window.origin)
     return dark
+
+
+def _cut(array: np.ndarray, array_window: Window, window: Window) -> np.ndarray:
+    """The part of ``array`` (covering ``array_window`` of the frame) in ``window``."""
+    return array[
+        window.v0 - array_window.v0 : window.v1 - array_window.v0,
+        window.u0 - array_window.u0 : window.u1 - array_window.u0,
+    ]
+
+
+def _dark_near_darker(
+    source: np.ndarray,
+    padded: Window,
+    threshold: float,
+    window: Window,
+    shape: tuple[int, ...],
+) -> np.ndarray:
+    """The blurred 8-bit ``source`` (covering ``padded``) darker than ``threshold``,
+    in ``window``; blurred only near pixels already darker.
+
+    OpenCV's 8-bit Gaussian is bit-exact fixed point with weights summing to one:
+    a blurred pixel is never darker than the darkest pixel under its kernel. So a
+    dark pixel lies within the kernel's radius of a pixel darker than the threshold
+    before the blur; the box of those, grown by the radius, is blurred (with the
+    pad of real pixels around it that the whole window's blur sees) and the rest of
+    the window is not dark.
+    """
+    dark = np.zeros((window.v1 - window.v0, window.u1 - window.u0), dtype=bool)
+    left, top, width, height = cv2.boundingRect(_below(source, threshold).view(np.uint8))
+    if width == 0:
+        return dark
+    u, v = padded.origin
+    darker = Window(v + top, v + top + height, u + left, u + left + width)
+    near = darker.grown(_DARK_BLUR_RADIUS_PX, shape).intersection(window)
+    if near is None:
+        return dark
+    box = near.grown(_DARK_BLUR_PAD_PX, shape)  # inside ``padded``
+    blurred = _dark_blur_8u(_cut(source, padded, box))
+    _cut(dark, window, near)[...] = _below(_cut(blurred, box, near), threshold)
+    return dark
+
+
+def _below(grey: np.ndarray, threshold: float) -> np.ndarray:
+    """``grey < threshold`` of 8-bit levels, compared as integers: an integer is
+    below ``threshold`` exactly when it is below its ceiling (a comparison with a
+    float would convert every pixel)."""
+    if not math.isfinite(threshold) or not 0 < threshold <= 255:
+        return grey < threshold
+    return grey < np.uint8(math.ceil(threshold))
+
+
+def _dark_blur_8u(grey: np.ndarray) -> np.ndarray:
+    """``cv2.GaussianBlur(grey, (0, 0), 0.8)`` of an 8-bit image, run along its
+    longer side.
+
+    The kernel and the border rule are the same across and down, and the 8-bit
+    filter sums in exact fixed point, rounding once at the end: the blur of the
+    transpose is the transpose of the blur. OpenCV's filter costs per row, so a
+    tall, narrow box (a hanging strip's) is blurred lying down, several times
+    faster.
+    """
+    if grey.shape[0] <= grey.shape[1]:
+        return cv2.GaussianBlur(grey, (0, 0), 0.8)
+    return cv2.GaussianBlur(np.ascontiguousarray(grey.T), (0, 0), 0.8).T
 
 
 def _reaches_inner_edge(
@@ -477,6 +592,114 @@ MIN_KNOT_SPACING_PX = 40.0
 
 def _knot_spacing_mm(parameters: FullParameters, scale_px_per_mm: float) -> float:
     return max(parameters.knot_spacing_mm, MIN_KNOT_SPACING_PX / scale_px_per_mm)
+
+
+#: Largest turn of the reference strip's fitted tangent from C over the stretch
+#: that fixes the reference axis, rad: over it the strip is close enough to a
+#: parabola that the parabola's tangent at C is unbiased.
+AXIS_STRETCH_TURN_RAD = math.radians(1.0)
+
+#: Shortest stretch for the axis, in knot spacings: shorter than that, the
+#: spline's own tangent at C is as good.
+AXIS_MIN_STRETCH_KNOTS = 2.0
+
+#: The axis's model term, rad: how far the sub-pixel centerline of a straight
+#: strip tilts as its edges drift across the pixel grid and the lens bends it (a
+#: bias the same for a whole series), measured against rendered truth by
+#: ``benchmarks.error_budget``: 2.1e-4 rad, against a scatter of 1e-5 over seeds.
+AXIS_MODEL_RAD = 2.0e-4
+
+
+@dataclass(frozen=True)
+class ReferenceAxis:
+    """The reference strip axis: the reference strip's tangent angle at C.
+
+    Attributes
+    ----------
+    phi0_rad : float
+        The axis as a tangent angle (0 = straight down, +y).
+    u_phi0_rad : float
+        Its standard uncertainty.
+    method : str
+        ``"parabola"``: the tangent at C of a parabola fitted to the straight
+        first stretch of the reference centerline; ``"spline"``: the fitted
+        shape's own tangent at C (a strip curved right from the clamp).
+    stretch_mm : float
+        Length of the stretch used (the spline: 0).
+    """
+
+    phi0_rad: float
+    u_phi0_rad: float
+    method: str
+    stretch_mm: float = 0.0
+
+
+def reference_axis(body_mm: np.ndarray, shape: ShapeFit, knot_spacing_mm: float) -> ReferenceAxis:
+    """The tangent at C of the reference strip, and its uncertainty.
+
+    A spline's tangent at its end is fixed by the few points within one knot
+    interval, so it scatters several times more than the points' precision
+    warrants. Where the reference strip stays within :data:`AXIS_STRETCH_TURN_RAD`
+    of its direction at C for at least :data:`AXIS_MIN_STRETCH_KNOTS` knot
+    spacings (an unactuated strip usually does over its whole length), the
+    axis is instead the tangent at C of a parabola, ``across = a + b along + c
+    along^2``, fitted to the points of that stretch (C itself left out: it is
+    found by extrapolation to the image edge, from these same points). Its
+    uncertainty is the least-squares covariance of ``b`` from the residuals,
+    inflated for their correlation along the strip, with :data:`AXIS_MODEL_RAD`
+    added in quadrature.
+
+    Parameters
+    ----------
+    body_mm : (N, 2) ndarray
+        The reference centerline, C first, in sample-plane mm.
+    shape : ShapeFit
+        Its fitted shape.
+    knot_spacing_mm : float
+        The fit's knot spacing.
+
+    Returns
+    -------
+    ReferenceAxis
+    """
+    spline_axis = ReferenceAxis(
+        float(shape.phi_rad[0]), math.hypot(shape.u_phi0_rad, AXIS_MODEL_RAD), "spline"
+    )
+    turned = np.abs(shape.phi_rad - shape.phi_rad[0]) > AXIS_STRETCH_TURN_RAD
+    stretch_mm = float(shape.s_mm[np.argmax(turned)] if turned.any() else shape.s_mm[-1])
+    if stretch_mm < AXIS_MIN_STRETCH_KNOTS * knot_spacing_mm:
+        return spline_axis
+    points = np.asarray(body_mm, float)[1:]
+    steps = np.hypot(*np.diff(np.asarray(body_mm, float), axis=0).T)
+    arc = np.cumsum(steps)
+    points = points[arc <= stretch_mm]
+    if points.shape[0] < 10:
+        return spline_axis
+    phi = float(shape.phi_rad[0])
+    direction = np.array([math.sin(phi), math.cos(phi)])
+    normal = np.array([direction[1], -direction[0]])
+    along = points @ direction
+    across = points @ normal
+    design = np.column_stack([np.ones_like(along), along, along**2])
+    coefficients, *_ = np.linalg.lstsq(design, across, rcond=None)
+    residual = across - design @ coefficients
+    dof = max(points.shape[0] - 3, 1)
+    sigma2 = float(residual @ residual) / dof
+    from metrology.shape import MAX_CORRELATION_LAG, _autocorrelation
+
+    rho = _autocorrelation(residual, max_lag=MAX_CORRELATION_LAG)
+    inflation = 1.0 + 2.0 * sum(rho)
+    covariance = sigma2 * inflation * np.linalg.inv(design.T @ design)
+    slope = float(coefficients[1])
+    u_slope = math.sqrt(max(float(covariance[1, 1]), 0.0))
+    # With normal = (cos phi, -sin phi), the tangent direction + slope * normal
+    # has the angle phi + atan(slope).
+    return ReferenceAxis(
+        phi0_rad=phi + math.atan(slope),
+        u_phi0_rad=math.hypot(u_slope / (1.0 + slope**2), AXIS_MODEL_RAD),
+        method="parabola",
+        stretch_mm=stretch_mm,
+    )
 
 
 #: Largest relative change of the arc length from the reference frame's before a
@@ -678,11 +901,16 @@ def full_reference(
     result = measure_full_frame(image, partial_reference, parameters=parameters)
     if result.shape is None:
         raise MetrologyError(f"{frame_name}: {result.message}")
+    axis = reference_axis(
+        result.body_mm, result.shape, _knot_spacing_mm(parameters, scale.scale_px_per_mm)
+    )
     return replace(
         partial_reference,
         length0_mm=float(result.shape.length_mm),
-        phi0_rad=float(result.shape.phi_rad[0]),
-        u_phi0_rad=float(result.shape.u_phi0_rad),
+        phi0_rad=axis.phi0_rad,
+        u_phi0_rad=axis.u_phi0_rad,
+        axis_method=axis.method,
+        axis_stretch_mm=axis.stretch_mm,
         tip0_mm=result.tip_mm,
         tip0_cov_mm2=result.tip_cov_mm2,
         tip0_tangent=result.tip_tangent,
@@ -752,7 +980,7 @@ def _centerline_in_window(
 ) -> CenterlinePx:
     """:func:`extract_centerline` of the whole frame, computed around the strip."""
     extent = max(strip_window.v1 - strip_window.v0, strip_window.u1 - strip_window.u0, 1)
-    thickness = float(strip_mask[strip_window.slices].sum()) / extent
+    thickness = float(np.count_nonzero(strip_mask[strip_window.slices])) / extent
     margin = int(np.ceil(CENTERLINE_MARGIN_PX + CENTERLINE_MARGIN_THICKNESSES * thickness))
     margin += int(np.ceil(6.0 * blur_sigma_px))
     window = strip_window.grown(margin, grey.shape)
