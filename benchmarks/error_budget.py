@@ -21,11 +21,12 @@ too, with its correlation with phi(0)'s.
 Last, the figures behind full mode's model terms (``metrology/full.py``), from
 the tip's error in pixels split along and across the true tip tangent:
 ``END_COMMON_PX`` (the mean error, the same in every frame, per image
-coordinate), ``END_SHAPE_PX`` (the RMS over shapes of the along-tangent bias
-left after it) and ``END_SHAPE_CORRELATION_DEG`` (how fast it changes with the
-bending angle), ``END_NOISE_PX`` (the tip's scatter over noise seeds),
-``ARC_END_MODEL_PX`` (the RMS arc length bias) and ``AXIS_MODEL_RAD`` (the
-axis's bias).
+coordinate); for ``END_FRAME_PX``, the along-tangent bias left after it (its RMS
+over shapes, and how fast it changes with the bending angle) and the tip's
+scatter over noise seeds; ``ARC_END_MODEL_PX`` (the arc length's bias) and
+``AXIS_MODEL_RAD`` (the axis's bias). "Robust" figures are 1.4826 times the
+median absolute value, which a few large biases do not inflate as they do an
+RMS.
 """
 
 from __future__ import annotations
@@ -165,7 +166,10 @@ def print_end_model(
     noise = np.array([np.std(tip_px[f], axis=0, ddof=1) for f in frames])
     # The tip's scatter about each shape's mean, along the tangent, pooled.
     scatter = np.concatenate(
-        [(np.asarray(tip_px[f]) - np.mean(tip_px[f], axis=0)) @ t for f, t in zip(frames, tangent)]
+        [
+            (np.asarray(tip_px[f]) - np.mean(tip_px[f], axis=0)) @ t
+            for f, t in zip(frames, tangent, strict=True)
+        ]
     )
     arc_bias = np.array([np.mean(arc_px[f]) for f in frames])
     print()
@@ -175,7 +179,7 @@ def print_end_model(
         f"rms per coordinate {np.sqrt(np.mean(common**2)):.4f}"
     )
     print(
-        f"  shape-dependent bias after it, along the tangent (END_SHAPE_PX): rms "
+        f"  shape-dependent bias after it, along the tangent (END_FRAME_PX): rms "
         f"{np.sqrt(np.mean(along**2)):.4f}, robust {ROBUST * np.median(np.abs(along)):.4f}, "
         f"max {np.abs(along).max():.4f}; across: rms "
         f"{np.sqrt(np.mean(across**2)):.4f}"
@@ -188,10 +192,10 @@ def print_end_model(
     length = -float(np.median(spacing)) / math.log(neighbours) if 0 < neighbours < 1 else math.inf
     print(
         f"  its correlation between shapes {np.median(spacing):.0f} degrees apart: "
-        f"{neighbours:.2f}, a decay length (END_SHAPE_CORRELATION_DEG) of {length:.0f} degrees"
+        f"{neighbours:.2f}, a decay length of {length:.0f} degrees"
     )
     print(
-        f"  tip noise over seeds (END_NOISE_PX): rms std {np.sqrt(np.mean(noise**2)):.4f}; "
+        f"  tip noise over seeds (END_FRAME_PX): rms std {np.sqrt(np.mean(noise**2)):.4f}; "
         f"robust {ROBUST * np.median(np.abs(scatter)):.4f}"
     )
     print(
