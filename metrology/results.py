@@ -33,6 +33,16 @@ def format_cell(value: Any) -> str:
     return str(value)
 
 
+def _format_column(values: np.ndarray) -> list[str]:
+    """:func:`format_cell` of each value of a 1-D array (floats without the per-cell
+    type checks: a run writes some 150 of them per frame)."""
+    if values.dtype.kind == "f":
+        return ["" if x != x else repr(x) for x in values.tolist()]
+    if values.dtype.kind in "iu":
+        return [str(x) for x in values.tolist()]
+    return [format_cell(x) for x in values.tolist()]
+
+
 class CsvRowWriter:
     """Write dictionaries as CSV rows, flushing each one to disk.
 
@@ -81,7 +91,7 @@ class CsvRowWriter:
         for name in self.columns:
             value = columns.get(name)
             if np.ndim(value) == 1:
-                cells.append([format_cell(x) for x in np.asarray(value).tolist()])
+                cells.append(_format_column(np.asarray(value)))
             else:
                 cells.append([format_cell(value)] * n_rows)
         self._writer.writerows(zip(*cells, strict=True))

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from scipy.sparse import csgraph
 
 from metrology import centerline as cl
@@ -336,3 +337,18 @@ def test_grey_windows_inside_the_last_one_are_views_of_the_same_levels():
     assert inside.base is not None  # a view, not converted again
     assert np.array_equal(frame[other.slices], grey[other.slices])
     assert np.array_equal(frame[full.Window.whole(grey.shape).slices], grey)
+
+
+@given(
+    arrays(
+        np.float64,
+        st.integers(0, 30),
+        elements=st.floats(allow_nan=True, allow_infinity=True, width=64),
+    )
+)
+def test_csv_columns_format_as_cells(values):
+    from metrology.results import _format_column, format_cell
+
+    assert _format_column(values) == [format_cell(v) for v in values]
+    as_int = np.arange(values.size, dtype=np.int64) - 7
+    assert _format_column(as_int) == [format_cell(v) for v in as_int]

@@ -94,7 +94,7 @@ def test_reported_uncertainty_is_honest(sweep_validation, label):
 def test_uncertainty_of_the_other_quantities_stays_near_honest(sweep_validation, label):
     summary = _quantity(sweep_validation, label).summary()
     # Not yet at the 90% / 3x target: coverage holds (measured 97-100% on this
-    # sweep) but U is generous, median U / median |error| 3.3-4.0 here and up to 5.6
+    # sweep) but U is generous, median U / median |error| 3.1-3.8 here and up to 4.9
     # (axial) on the large-angle preset: a guard against the budget getting worse.
     assert summary["coverage"] >= 0.9  # the target
     assert summary["u_ratio"] <= 5.0  # not yet the target of 3
