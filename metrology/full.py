@@ -1104,8 +1104,11 @@ def measure_full_frame(
     values["tip_y_mm_u"] = with_scale(tip[1], math.sqrt(tip_cov_total[1, 1]))
 
     displacement = tip - reference.tip0_mm
-    displacement_cov = tip_cov + reference.tip0_cov_mm2
-    if calibration is not None and "displacement_cov" in calibration:
+    # The reference frame itself, measured again, gives T(0) to the last bit: its
+    # displacement is zero with nothing uncertain about it.
+    is_reference = reference.length0_mm > 0 and np.array_equal(tip, reference.tip0_mm)
+    displacement_cov = np.zeros((2, 2)) if is_reference else tip_cov + reference.tip0_cov_mm2
+    if calibration is not None and "displacement_cov" in calibration and not is_reference:
         displacement_cov = displacement_cov + calibration["displacement_cov"]
     length = float(np.hypot(*displacement))
     if length > 0:
@@ -1141,6 +1144,8 @@ def measure_full_frame(
     )
     if calibration is not None and "u_chord_deg" in calibration:
         u_gamma = math.hypot(u_gamma, calibration["u_chord_deg"])
+    if is_reference:
+        u_gamma = 0.0
     values["chord_angle_deg"], values["chord_angle_deg_u"] = gamma, u_gamma
 
     arc = shape.length_mm

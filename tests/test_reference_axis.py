@@ -77,3 +77,24 @@ def test_straight_then_bending_strip_uses_the_straight_stretch_only():
     assert 20.0 < axis.stretch_mm <= turn_at + 1.0
     # The stretch runs into the start of the bend, which the parabola absorbs.
     assert axis.phi0_rad == pytest.approx(math.radians(3.0), abs=math.radians(0.02))
+
+
+def test_the_reference_frame_itself_has_zero_displacement_and_no_uncertainty_in_it():
+    from metrology.full import FullParameters, full_reference, measure_full_frame
+    from metrology.synth import make_preset, render_background, render_frame
+
+    spec = make_preset("sweep", n_frames=4, seed=3)
+    background = render_background(spec)
+    parameters = FullParameters(blur_sigma_px=spec.blur_sigma_px)
+    reference_image = render_frame(spec, 0, background=background)[0]
+    reference = full_reference(reference_image, parameters=parameters)
+    again = measure_full_frame(reference_image, reference, parameters=parameters)
+    values = again.values
+    for name in ("displacement_mm", "deflection_mm", "axial_mm", "chord_angle_deg"):
+        assert values[name] == 0.0 and values[f"{name}_u"] == 0.0, name
+    # Another frame keeps its uncertainty.
+    other = measure_full_frame(
+        render_frame(spec, 2, background=background)[0], reference, parameters=parameters
+    )
+    assert other.values["displacement_mm"] > 1.0
+    assert other.values["displacement_mm_u"] > 0.0
