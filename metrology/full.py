@@ -338,6 +338,29 @@ def _circle_disc(
     return disc.astype(bool)
 
 
+def _circle_disc_in(
+    window: Window, frame_shape: tuple[int, ...], circle: CircleDetection, margin_px: float
+) -> np.ndarray:
+    """:func:`_circle_disc` of the whole frame, cut to ``window``.
+
+    Drawn in an image that holds the whole ellipse (cut only where the frame cuts
+    it): ``cv2.ellipse`` clips the ellipse's polygon to the image it draws in, and a
+    polygon clipped to a window's edge can fill a pixel on that edge differently
+    from the same polygon drawn in the whole frame.
+    """
+    reach = math.ceil(max(circle.semi_axes_px) + margin_px + 2.0)
+    u, v = (math.floor(c) for c in circle.centre_px)
+    around = Window(v - reach, v + reach + 2, u - reach, u + reach + 2)
+    inside = around.intersection(Window.whole(frame_shape))
+    if inside is None:
+        return np.zeros((window.v1 - window.v0, window.u1 - window.u0), dtype=bool)
+    canvas = inside.union(window)
+    disc = _circle_disc(
+        (canvas.v1 - canvas.v0, canvas.u1 - canvas.u0), circle, margin_px, canvas.origin
+    )
+    return _cut(disc, canvas, window)
+
+
 def _circle_near(circle: CircleDetection, margin_px: float, window: Window) -> bool:
     """Whether the circle's ellipse grown by ``margin_px`` may cover a pixel of
     ``window``: False when the square around it (its larger semi-axis, the margin
@@ -369,11 +392,15 @@ def _dark_mask(grey: np.ndarray, threshold: float, circle: CircleDetection | Non
 
 
 def _touches_circle(
-    mask: np.ndarray, circle: CircleDetection | None, origin: tuple[int, int] = (0, 0)
+    mask: np.ndarray,
+    circle: CircleDetection | None,
+    origin: tuple[int, int] = (0, 0),
+    frame_shape: tuple[int, ...] | None = None,
 ) -> bool:
     """Whether the strip reaches the band just outside the removed disc.
 
-    ``mask`` may be a window of the frame whose top-left pixel is ``origin``.
+    ``mask`` may be a window, whose top-left pixel is ``origin``, of a frame of
+    ``frame_shape`` (by default, the frame that ends where the mask does).
     """
     if circle is None:
         return False
@@ -381,8 +408,9 @@ def _touches_circle(
     window = Window(v, v + mask.shape[0], u, u + mask.shape[1])
     if not _circle_near(circle, CIRCLE_MARGIN_PX + 2.0, window):
         return False
-    ring = _circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX + 2.0, origin)
-    ring &= ~_circle_disc(mask.shape, circle, CIRCLE_MARGIN_PX, origin)
+    shape = (window.v1, window.u1) if frame_shape is None else frame_shape
+    ring = _circle_disc_in(window, shape, circle, CIRCLE_MARGIN_PX + 2.0)
+    ring &= ~_circle_disc_in(window, shape, circle, CIRCLE_MARGIN_PX)
     return bool((mask & ring).any())
 
 
@@ -470,7 +498,7 @@ def _dark_in_window(
     else:
         dark = _cut(cv2.GaussianBlur(source, (0, 0), 0.8), padded, window) < threshold
     if circle is not None and _circle_near(circle, CIRCLE_MARGIN_PX, window):
-        dark &= ~_circle_disc(dark.shape, circle, CIRCLE_MARGIN_PX, window.origin)
+        dark &= ~_circle_disc_in(window, grey.shape, circle, CIRCLE_MARGIN_PX)
     return dark
 
 
@@ -1041,7 +1069,7 @@ def measure_full_frame(
         strip, search = _segment_in_window(grey, reference, coarse, previous_mask, previous_window)
     except MetrologyError as error:
         return _missing("no_strip", str(error))
-    if _touches_circle(strip.mask, reference.circle, search.origin):
+    if _touches_circle(strip.mask, reference.circle, search.origin, grey.shape[:2]):
         return _missing(
             "strip_touches_circle",
             "the strip touches the reference circle: where they meet, the strip cannot be "

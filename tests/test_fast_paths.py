@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.sparse import csgraph
@@ -285,6 +285,7 @@ def test_integer_comparison_with_the_threshold(seed, threshold):
 
 @given(SEEDS, st.booleans(), st.booleans())
 @settings(max_examples=150, deadline=None)
+@example(seed=631183, with_circle=True, as_float=False)  # a disc clipped at the window
 def test_dark_in_a_window_is_the_frames_dark_mask_cut_to_it(seed, with_circle, as_float):
     rng = np.random.default_rng(seed)
     height, width = int(rng.integers(10, 90)), int(rng.integers(10, 90))
@@ -352,3 +353,47 @@ def test_csv_columns_format_as_cells(values):
     assert _format_column(values) == [format_cell(v) for v in values]
     as_int = np.arange(values.size, dtype=np.int64) - 7
     assert _format_column(as_int) == [format_cell(v) for v in as_int]
+
+
+@given(SEEDS)
+@settings(max_examples=150, deadline=None)
+def test_touching_the_circle_in_a_window_is_as_in_the_whole_frame(seed):
+    rng = np.random.default_rng(seed)
+    height, width = int(rng.integers(20, 90)), int(rng.integers(20, 90))
+    circle = SimpleNamespace(
+        centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
+        semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
+        angle_deg=float(rng.uniform(-90, 90)),
+    )
+    mask = rng.random((height, width)) < 0.01
+    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
+    window = full.Window(
+        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
+    )
+    inside = np.zeros_like(mask)
+    inside[window.slices] = mask[window.slices]
+    assert full._touches_circle(
+        mask[window.slices], circle, window.origin, (height, width)
+    ) == full._touches_circle(inside, circle)
+
+
+@given(SEEDS)
+@settings(max_examples=300, deadline=None)
+def test_the_circles_disc_in_a_window_is_the_whole_frames_cut_to_it(seed):
+    # Drawn in the window alone, 2 % of such cases filled an edge pixel differently.
+    rng = np.random.default_rng(seed)
+    height, width = int(rng.integers(20, 90)), int(rng.integers(20, 90))
+    circle = SimpleNamespace(
+        centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
+        semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
+        angle_deg=float(rng.uniform(-90, 90)),
+    )
+    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
+    window = full.Window(
+        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
+    )
+    whole = full._circle_disc((height, width), circle, full.CIRCLE_MARGIN_PX)
+    assert np.array_equal(
+        full._circle_disc_in(window, (height, width), circle, full.CIRCLE_MARGIN_PX),
+        whole[window.slices],
+    )
