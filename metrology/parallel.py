@@ -20,7 +20,11 @@ in sequence (by induction from frame 0). If it does not, the workers are
 stopped and the rest of the selection is measured here, decoding in sequence,
 so a codec whose seeking is not frame-exact gives the same rows, only slower.
 Each worker's queue holds at most two chunks (rows only, never images), so
-memory stays flat however long the clip.
+memory stays flat however long the clip. A chunk travels in pieces of
+:data:`PIECE_FRAMES` frames, so the parent writes rows while it is measured;
+in full mode the workers also format the curvature and centerline rows
+(:func:`~metrology.pipeline.with_shape_csv`), and only that text goes back of
+the shape.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import queue as queue_module
 import traceback
 import zlib
 from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 from metrology.errors import MetrologyError
@@ -41,6 +46,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CHUNK_FRAMES",
+    "PIECE_FRAMES",
     "VIDEO_CHUNK_FRAMES",
     "chunk_length",
     "frame_digest",
@@ -52,10 +58,22 @@ __all__ = [
 CHUNK_FRAMES = 32
 #: Longest chunk of a video that workers seek in (a seek costs some 20 decodes).
 VIDEO_CHUNK_FRAMES = 256
+#: Frames a worker sends at once: the parent writes a chunk's rows as it goes.
+PIECE_FRAMES = 8
 #: Chunks a worker may have measured ahead of the parent.
 _QUEUE_CHUNKS = 2
 #: Thread-pool sizes set to one in the workers' environment.
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: Modules the workers' server imports: the toolkit, and what its measurement
+#: imports on first use (scikit-image's skeleton and geodesic paths: some 80 ms
+#: that each worker would otherwise spend on its first frame).
+_PRELOAD = (
+    "metrology.pipeline",
+    "metrology.parallel",
+    "metrology.batch",
+    "skimage.morphology",
+    "skimage.graph",
+)
 #: How often the parent checks that a silent worker is still alive, s.
 _POLL_S = 1.0
 
@@ -65,12 +83,15 @@ class WorkerError(MetrologyError):
 
 
 def _portable(measured: MeasuredFrame) -> MeasuredFrame:
-    """The measured frame without its image and mask, to send to the parent."""
-    from dataclasses import replace
-
+    """The measured frame without its image and mask, to send to the parent; once
+    its shape's rows are formatted (``shape_csv``), without the shape, the
+    centerline and the body points either (some 110 kB a frame to pickle)."""
     full = measured.full
     if full is not None:
-        full = replace(full, strip_mask=None)
+        dropped: dict[str, Any] = {"strip_mask": None}
+        if measured.shape_csv is not None:
+            dropped.update(shape=None, centerline=None, body_mm=None)
+        full = replace(full, **dropped)
     return replace(measured, full=full, image=None)
 
 
@@ -118,48 +139,96 @@ def worker_frames(
         yield position, frame, mine(position)
 
 
-def _work(
-    source: FrameSource,
-    references: References,
-    settings: MeasureSettings,
-    worker: int,
-    workers: int,
-    chunk_frames: int,
-    seek_gap: int | None,
-    out: Any,
-) -> None:
-    """A worker: measure chunks ``worker, worker + workers, ...`` into ``out``.
+class _Outbox:
+    """A worker's end of its queue: each chunk's frames in pieces of
+    :data:`PIECE_FRAMES`, so that the parent writes rows while the chunk is
+    being measured.
+
+    A piece is ``(frames, warm, final, last)``: ``warm`` the digest of the warm-up
+    frame decoded before the chunk, ``final`` whether the chunk ends with it and
+    ``last`` (on the final piece) the digest of the chunk's last frame.
+    """
+
+    def __init__(self, out: Any, *, check: bool) -> None:
+        self._out = out
+        self._check = check
+        self._frames: list[MeasuredFrame] = []
+        self._chunk: int | None = None
+        self._warm: int | None = None
+        self._last_image: Any = None
+
+    def add(self, chunk: int, measured: MeasuredFrame, image: Any, warm: int | None) -> None:
+        """Queue a frame of ``chunk`` (``warm``: the digest before it, if it starts it)."""
+        if chunk != self._chunk:
+            self.close_chunk()
+            self._chunk, self._warm = chunk, warm
+        self._frames.append(_portable(measured))
+        self._last_image = image
+        if len(self._frames) == PIECE_FRAMES:
+            self._send(final=False)
+
+    def close_chunk(self) -> None:
+        """Send the rest of the current chunk, with its last frame's digest."""
+        if self._chunk is not None:
+            self._send(final=True)
+            self._chunk = None
+
+    def _send(self, *, final: bool) -> None:
+        last = frame_digest(self._last_image) if final and self._check else None
+        self._out.put(("frames", (self._frames, self._warm, final, last)))
+        self._frames = []
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What one worker measures: chunks ``worker, worker + workers, ...`` of the
+    selection (``chunk_frames`` frames each), seeking over ``seek_gap`` frames or
+    more, formatting the shapes' rows if ``shape_csv``."""
+
+    source: FrameSource
+    references: References
+    settings: MeasureSettings
+    worker: int
+    workers: int
+    chunk_frames: int
+    seek_gap: int | None
+    shape_csv: bool
+
+
+def _work(job: _Job, out: Any) -> None:
+    """A worker: measure its chunks into ``out`` (:class:`_Outbox`).
 
     Each chunk goes with the digests of the warm-up frame decoded before it and of
     its last frame, for the parent to check the seeks.
     """
     import cv2
 
-    from metrology.pipeline import FrameTracker, measure_frame
+    from metrology.pipeline import FrameTracker, measure_frame, with_shape_csv
 
     cv2.setNumThreads(1)
     try:
-        shape = None if references.frame.image is None else references.frame.image.shape
-        check = seek_gap is not None and source.seekable
+        references, settings = job.references, job.settings
+        image = references.frame.image
+        check = job.seek_gap is not None and job.source.seekable
         tracker = FrameTracker()
-        batch: list[MeasuredFrame] = []
-        current = warm = first = last_image = None
+        outbox = _Outbox(out, check=check)
+        warm = None
         for position, frame, is_mine in worker_frames(
-            source, worker, workers, chunk_frames, shape=shape, seek_gap=seek_gap
+            job.source,
+            job.worker,
+            job.workers,
+            job.chunk_frames,
+            shape=None if image is None else image.shape,
+            seek_gap=job.seek_gap,
         ):
             measured = measure_frame(frame, references, settings, tracker)
             if not is_mine:
                 warm = frame_digest(frame.image) if check else None
                 continue
-            chunk = position // chunk_frames
-            if chunk != current:
-                if batch:
-                    out.put(("chunk", (batch, first, frame_digest(last_image) if check else None)))
-                batch, first, warm, current = [], warm, None, chunk
-            batch.append(_portable(measured))
-            last_image = frame.image
-        if batch:
-            out.put(("chunk", (batch, first, frame_digest(last_image) if check else None)))
+            if job.shape_csv:
+                measured = with_shape_csv(measured, references, settings)
+            outbox.add(position // job.chunk_frames, measured, frame.image, warm)
+        outbox.close_chunk()
         out.put(("done", None))
     except BaseException as error:  # pragma: no cover - reported through the parent
         out.put(("error", f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
@@ -175,7 +244,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
         return multiprocessing.get_context("spawn")  # pragma: no cover - Windows
     context = multiprocessing.get_context("forkserver")
     # Takes effect when the server is not running yet; it only adds imports.
-    context.set_forkserver_preload(["metrology.pipeline", "metrology.parallel", "metrology.batch"])
+    context.set_forkserver_preload(list(_PRELOAD))
     from multiprocessing import forkserver
 
     forkserver.ensure_running()
@@ -190,6 +259,7 @@ def measure_in_parallel(
     workers: int,
     chunk_frames: int | None = None,
     seek_gap: int | str | None = "auto",
+    shape_csv: bool = False,
 ) -> Iterator[MeasuredFrame]:
     """Measure the selection on ``workers`` processes; yield the frames in order.
 
@@ -205,11 +275,16 @@ def measure_in_parallel(
         Workers seek in a video over at least this many frames they do not
         need (checked, see the module's notes); None: they grab through them;
         "auto": :data:`~metrology.frames.SEEK_MIN_FRAMES`.
+    shape_csv : bool
+        The workers format each frame's rows of ``curvature.csv`` and
+        ``centerlines.csv`` (:func:`~metrology.pipeline.with_shape_csv`) and keep
+        the shape, the centerline and the body points.
 
     Yields
     ------
     MeasuredFrame
-        Without image and strip mask; the tip path is not filled in.
+        Without image and strip mask (and with ``shape_csv``, without shape,
+        centerline and body points); the tip path is not filled in.
 
     Raises
     ------
@@ -225,18 +300,39 @@ def measure_in_parallel(
     if workers < 1 or chunk_frames < 1:
         raise MetrologyError(f"workers {workers}, chunk {chunk_frames}: expected >= 1 each")
     context = worker_context()
-    queues = [context.Queue(maxsize=_QUEUE_CHUNKS) for _ in range(workers)]
+    # A chunk is at most chunk_frames // PIECE_FRAMES full pieces and a final one.
+    pieces = _QUEUE_CHUNKS * (chunk_frames // PIECE_FRAMES + 1)
+    queues = [context.Queue(maxsize=pieces) for _ in range(workers)]
+    job = _Job(source, references, settings, 0, workers, chunk_frames, seek_gap, shape_csv)
     processes = [
         context.Process(
             target=_work,
-            args=(source, references, settings, w, workers, chunk_frames, seek_gap, queues[w]),
+            args=(replace(job, worker=w), queues[w]),
             name=f"ipmc-measure-{w}",
             daemon=True,
         )
         for w in range(workers)
     ]
-    # One thread per worker process: the workers are the parallelism, and BLAS or
-    # OpenCV thread pools in each would only fight over the same cores.
+    _start(processes)
+    try:
+        resume = yield from _in_order(queues, processes)
+    finally:
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+        for process in processes:
+            process.join(timeout=5)
+        for q in queues:
+            q.close()
+            q.cancel_join_thread()
+    if resume is not None:
+        start = resume * chunk_frames
+        yield from _measure_from(source, references, settings, start, shape_csv=shape_csv)
+
+
+def _start(processes: list[Any]) -> None:
+    """Start the workers with one thread each for BLAS and OpenCV: the workers are
+    the parallelism, and thread pools in each would only fight over the cores."""
     saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
     os.environ.update(dict.fromkeys(_THREAD_VARIABLES, "1"))
     try:
@@ -248,46 +344,59 @@ def measure_in_parallel(
                 os.environ.pop(name, None)
             else:
                 os.environ[name] = value
-    chunk = 0
-    try:
-        previous_last = None
+
+
+def _in_order(queues: list[Any], processes: list[Any]) -> Iterator[MeasuredFrame]:
+    """Yield the workers' frames chunk after chunk, in order, as their pieces come.
+
+    Returns (as the generator's value) None when every worker is done, or the
+    chunk whose seek check failed: nothing of it has been yielded.
+
+    Raises
+    ------
+    WorkerError
+        A worker failed or died.
+    """
+    chunk, previous_last = 0, None
+    while True:
+        w = chunk % len(queues)
+        first = True
         while True:
-            w = chunk % workers
             kind, payload = _next(queues[w], processes[w])
             if kind == "done":
-                return
+                return None
             if kind == "error":
                 raise WorkerError(f"worker {w} failed: {payload.strip().splitlines()[0]}")
-            batch, warm, last = payload
-            if chunk > 0 and warm != previous_last:
-                break  # the seek before this chunk did not land on the right frame
-            yield from batch
-            previous_last = last
-            chunk += 1
-    finally:
-        for process in processes:
-            if process.is_alive():
-                process.terminate()
-        for process in processes:
-            process.join(timeout=5)
-        for q in queues:
-            q.close()
-            q.cancel_join_thread()
-    yield from _measure_from(source, references, settings, chunk * chunk_frames)
+            frames, warm, final, last = payload
+            if first and chunk > 0 and warm != previous_last:
+                return chunk  # the seek before this chunk did not land on the right frame
+            first = False
+            yield from frames
+            if final:
+                break
+        previous_last = last
+        chunk += 1
 
 
 def _measure_from(
-    source: FrameSource, references: References, settings: MeasureSettings, start: int
+    source: FrameSource,
+    references: References,
+    settings: MeasureSettings,
+    start: int,
+    *,
+    shape_csv: bool = False,
 ) -> Iterator[MeasuredFrame]:
     """Measure positions ``start, start + 1, ...`` here, decoding in sequence (after
     a warm-up on the frame before), as one process would."""
-    from metrology.pipeline import FrameTracker, measure_frame
+    from metrology.pipeline import FrameTracker, measure_frame, with_shape_csv
 
     shape = None if references.frame.image is None else references.frame.image.shape
     tracker = FrameTracker()
     for position, frame in source.iter_positions(lambda p: p >= start - 1, shape=shape):
         measured = measure_frame(frame, references, settings, tracker)
         if position >= start:
+            if shape_csv:
+                measured = with_shape_csv(measured, references, settings)
             yield _portable(measured)
 
 

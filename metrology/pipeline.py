@@ -42,7 +42,7 @@ from metrology.paper import (
     measure_paper_frame_in_window,
     paper_reference,
 )
-from metrology.results import CsvRowWriter, prepare_output_folder, write_json
+from metrology.results import CsvBlock, CsvRowWriter, prepare_output_folder, write_json
 
 __all__ = [
     "MEASUREMENT_COLUMNS",
@@ -56,6 +56,7 @@ __all__ = [
     "measure_frame",
     "measure_frames",
     "run_measurement",
+    "with_shape_csv",
 ]
 
 #: Measurement modes: the paper's method, the full shape, or both side by side.
@@ -254,11 +255,17 @@ class MeasuredFrame:
     the image that full mode's pixel coordinates refer to; kept so that an
     observer (an overlay writer, say) can draw on it in the same pass. It is
     None for an unreadable frame.
+
+    ``shape_csv`` holds the frame's rows of ``curvature.csv`` and
+    ``centerlines.csv``, formatted where the frame was measured
+    (:func:`with_shape_csv`); None when not asked for or when full mode found no
+    shape.
     """
 
     row: dict[str, Any]
     full: FullResult | None = None
     image: np.ndarray | None = field(default=None, repr=False)
+    shape_csv: tuple[CsvBlock, CsvBlock] | None = field(default=None, repr=False)
 
     @property
     def status(self) -> str:
@@ -373,6 +380,7 @@ def measure_frames(
     settings: MeasureSettings,
     *,
     workers: int = 1,
+    shape_csv: bool = False,
 ) -> Iterator[MeasuredFrame]:
     """Measure every selected frame, in order; one row each, bad frames flagged.
 
@@ -387,20 +395,31 @@ def measure_frames(
     workers : int
         Processes that decode and measure (see :mod:`metrology.parallel`); 1
         measures here, frame after frame. The rows are the same either way.
+    shape_csv : bool
+        Also format each frame's rows of ``curvature.csv`` and ``centerlines.csv``
+        (:func:`with_shape_csv`), in the worker that measured it.
 
     Yields
     ------
     MeasuredFrame
         In the source's order. With several workers, ``image`` and the strip's
-        mask are not sent back (None).
+        mask are not sent back (None); with ``shape_csv`` too, neither are the
+        shape, the centerline and the body points (``full.shape`` is None; their
+        rows are in ``shape_csv``).
     """
     if workers > 1:
         from metrology.parallel import measure_in_parallel
 
-        measured_frames = measure_in_parallel(source, references, settings, workers=workers)
+        measured_frames = measure_in_parallel(
+            source, references, settings, workers=workers, shape_csv=shape_csv
+        )
     else:
         tracker = FrameTracker()
         measured_frames = (measure_frame(frame, references, settings, tracker) for frame in source)
+        if shape_csv:
+            measured_frames = (
+                with_shape_csv(measured, references, settings) for measured in measured_frames
+            )
     path = TipPath()
     for measured in measured_frames:
         _add_tip_path(measured, path, references)
@@ -513,6 +532,28 @@ def _shape_rows(
     return curvature, centerline
 
 
+def with_shape_csv(
+    measured: MeasuredFrame, references: References, settings: MeasureSettings
+) -> MeasuredFrame:
+    """The measured frame with its rows of ``curvature.csv`` and ``centerlines.csv``
+    formatted (:attr:`MeasuredFrame.shape_csv`); unchanged without a shape.
+
+    Formatting takes some 150 cells a frame, so the workers do it where the
+    frame was measured, and the parent only writes the text.
+    """
+    full = measured.full
+    if full is None or full.shape is None:
+        return measured
+    curvature, centerline = _shape_rows(
+        measured.row["frame"], full.shape, references.full, settings.full.curvature_samples
+    )
+    blocks = (
+        CsvBlock.from_columns(CURVATURE_COLUMNS, curvature),
+        CsvBlock.from_columns(CENTERLINE_COLUMNS, centerline),
+    )
+    return dataclasses.replace(measured, shape_csv=blocks)
+
+
 def run_measurement(
     source: FrameSource,
     out_dir: Path,
@@ -546,7 +587,8 @@ def run_measurement(
     command_line : list of str, optional
         Recorded in ``run.json``; defaults to ``sys.argv``.
     progress : callable, optional
-        Called with each measured frame after its row is written.
+        Called with each measured frame after its row is written (with several
+        workers, as :func:`measure_frames` yields it with ``shape_csv``).
     workers : int
         Processes that decode and measure the frames (:func:`measure_frames`).
 
@@ -608,17 +650,14 @@ def run_measurement(
             curvature = CsvRowWriter(out_dir / "curvature.csv", CURVATURE_COLUMNS)
             centerlines = CsvRowWriter(out_dir / "centerlines.csv", CENTERLINE_COLUMNS)
             writers += [curvature, centerlines]
-        for measured in measure_frames(source, references, settings, workers=workers):
+        measured_frames = measure_frames(
+            source, references, settings, workers=workers, shape_csv=settings.uses_full
+        )
+        for measured in measured_frames:
             measurements.write(measured.row)
-            if measured.full is not None and measured.full.shape is not None:
-                curvature_rows, centerline_rows = _shape_rows(
-                    measured.row["frame"],
-                    measured.full.shape,
-                    references.full,
-                    settings.full.curvature_samples,
-                )
-                curvature.write_columns(curvature_rows)
-                centerlines.write_columns(centerline_rows)
+            if measured.shape_csv is not None:
+                curvature.write_block(measured.shape_csv[0])
+                centerlines.write_block(measured.shape_csv[1])
             counts[measured.status] += 1
             if progress is not None:
                 progress(measured)

@@ -7,10 +7,12 @@ measured. Missing numbers are written as empty cells.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import shutil
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TextIO
@@ -19,7 +21,7 @@ import numpy as np
 
 from metrology.errors import OutputExistsError
 
-__all__ = ["CsvRowWriter", "format_cell", "prepare_output_folder", "write_json"]
+__all__ = ["CsvBlock", "CsvRowWriter", "format_cell", "prepare_output_folder", "write_json"]
 
 
 def format_cell(value: Any) -> str:
@@ -41,6 +43,61 @@ def _format_column(values: np.ndarray) -> list[str]:
     if values.dtype.kind in "iu":
         return [str(x) for x in values.tolist()]
     return [format_cell(x) for x in values.tolist()]
+
+
+@dataclass(frozen=True)
+class CsvBlock:
+    """Rows of a CSV table as text, formatted ahead of writing (in a worker
+    process, say), byte for byte as :meth:`CsvRowWriter.write_columns` writes them.
+
+    Attributes
+    ----------
+    columns : tuple of str
+        The header the rows follow, in order.
+    text : str
+        The rows, each ended by a carriage return and a line feed (the ``csv``
+        module's default).
+    n_rows : int
+        How many rows ``text`` holds.
+    """
+
+    columns: tuple[str, ...]
+    text: str
+    n_rows: int
+
+    @classmethod
+    def from_columns(cls, header: Sequence[str], columns: Mapping[str, Any]) -> CsvBlock:
+        """Format a block given column-wise.
+
+        Parameters
+        ----------
+        header : sequence of str
+            The table's columns, in order.
+        columns : mapping of str to (N,) array_like or scalar
+            Each value is a 1-D array (one cell per row) or a scalar repeated on
+            every row; a column of ``header`` left out is empty. Cells are
+            formatted as by :func:`format_cell`.
+
+        Raises
+        ------
+        KeyError
+            A key of ``columns`` is not in ``header``.
+        """
+        header = tuple(header)
+        unknown = set(columns) - set(header)
+        if unknown:
+            raise KeyError(f"block has columns not in the header: {sorted(unknown)}")
+        n_rows = max((np.size(v) for v in columns.values() if np.ndim(v) == 1), default=1)
+        cells = []
+        for name in header:
+            value = columns.get(name)
+            if np.ndim(value) == 1:
+                cells.append(_format_column(np.asarray(value)))
+            else:
+                cells.append([format_cell(value)] * n_rows)
+        buffer = io.StringIO(newline="")
+        csv.writer(buffer).writerows(zip(*cells, strict=True))
+        return cls(header, buffer.getvalue(), n_rows)
 
 
 class CsvRowWriter:
@@ -83,20 +140,24 @@ class CsvRowWriter:
         Each value is a 1-D array (one cell per row) or a scalar repeated on every
         row; cells are formatted as by :func:`format_cell`.
         """
-        unknown = set(columns) - set(self.columns)
-        if unknown:
-            raise KeyError(f"block has columns not in the header: {sorted(unknown)}")
-        n_rows = max((np.size(v) for v in columns.values() if np.ndim(v) == 1), default=1)
-        cells = []
-        for name in self.columns:
-            value = columns.get(name)
-            if np.ndim(value) == 1:
-                cells.append(_format_column(np.asarray(value)))
-            else:
-                cells.append([format_cell(value)] * n_rows)
-        self._writer.writerows(zip(*cells, strict=True))
+        self.write_block(CsvBlock.from_columns(self.columns, columns))
+
+    def write_block(self, block: CsvBlock) -> None:
+        """Write rows formatted ahead (:class:`CsvBlock`), then flush once.
+
+        Raises
+        ------
+        ValueError
+            The block was formatted for another header.
+        """
+        if block.columns != self.columns:
+            raise ValueError(
+                f"{self.path.name}: block formatted for columns {list(block.columns)}, "
+                f"expected {list(self.columns)}"
+            )
+        self._file.write(block.text)
         self._file.flush()
-        self.rows_written += n_rows
+        self.rows_written += block.n_rows
 
     def close(self) -> None:
         """Close the file."""
