@@ -2,7 +2,7 @@
 numbers bit for bit.
 
 Each optimised step of segmentation and centerline extraction keeps its first,
-plain version (``*_reference``) or is compared here with the library call it
+plain version (in ``fast_path_references``) or is compared here with the library call it
 replaces; Hypothesis draws the inputs (images, masks, profiles, coordinates), and
 every comparison is exact (``np.array_equal``), not to a tolerance: the
 measurements must not move.
@@ -13,6 +13,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import cv2
+import fast_path_references as reference
 import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
@@ -77,7 +78,7 @@ def test_sampling_equals_the_reference(seed, height, width, integer_levels, outs
     # The last column and row, exactly, use the cell before them.
     u[0, :3], v[0, :3] = width - 1.0, height - 1.0
     u[1, :3], v[1, :3] = 0.0, 0.0
-    expected = cl._sample_reference(grey, u, v)
+    expected = reference.sample(grey, u, v)
     assert np.array_equal(cl._sample(grey, u, v), expected)
     if not outside:
         assert np.array_equal(cl._sample_inside(grey, u, v), expected)
@@ -132,7 +133,7 @@ def test_profile_centres_equal_the_reference(seed, thickness, blur, step, quanti
     if quantised:  # ties everywhere: the first minimum and the edge picks must agree
         profiles = np.round(profiles / 16.0) * 16.0
     got = cl._profile_centres(profiles, offsets, thickness, blur)
-    expected = cl._profile_centres_reference(profiles, offsets, thickness, blur)
+    expected = reference.profile_centres(profiles, offsets, thickness, blur)
     assert np.array_equal(got[0], expected[0]) and np.array_equal(got[1], expected[1])
 
 
@@ -165,11 +166,11 @@ def test_background_level_equals_the_reference(seed, height, width, thickness, f
     mask = strip_mask(rng, (height, width))
     if full_mask:  # no band at all: the reference's percentile fallback
         mask[:] = True
-    expected = cl._background_level_reference(grey, mask, thickness)
+    expected = reference.background_level(grey, mask, thickness)
     assert cl._background_level(levels, mask, thickness) == expected
     assert cl._background_level(grey, mask, thickness) == expected
     as_float = grey + np.float32(0.25)
-    expected = cl._background_level_reference(as_float, mask, thickness)
+    expected = reference.background_level(as_float, mask, thickness)
     assert cl._background_level(as_float.astype(np.float64), mask, thickness) == expected
 
 
@@ -189,7 +190,7 @@ def test_pixel_graph_equals_the_coordinate_assembly(seed, height, width, density
     rng = np.random.default_rng(seed)
     skeleton = rng.random((height, width)) < density
     graph, coordinates = cl._pixel_graph(skeleton)
-    expected, expected_coordinates = cl._pixel_graph_reference(skeleton)
+    expected, expected_coordinates = reference.pixel_graph(skeleton)
     assert np.array_equal(coordinates, expected_coordinates)
     assert graph.shape == expected.shape
     assert np.array_equal(graph.indptr, expected.indptr)
@@ -206,7 +207,7 @@ def reference_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.n
     cols = np.flatnonzero(mask.any(axis=0))
     v0, u0 = max(int(rows[0]) - 1, 0), max(int(cols[0]) - 1, 0)
     box = mask[v0 : int(rows[-1]) + 2, u0 : int(cols[-1]) + 2]
-    graph, coordinates = cl._pixel_graph_reference(skeletonize(box))
+    graph, coordinates = reference.pixel_graph(skeletonize(box))
     coordinates += np.array([u0, v0], dtype=float)
     start = int(
         np.argmin(np.hypot(coordinates[:, 0] - start_px[0], coordinates[:, 1] - start_px[1]))
