@@ -254,7 +254,7 @@ def measure_paper_frame(
         Never raises for a bad frame: the status says what went wrong.
     """
     contours = paper_contours(image, parameters=parameters)
-    return _result_from_contours(contours, len(contours), reference, parameters)
+    return _result_from_contours(contours, reference, parameters)
 
 
 def measure_paper_frame_in_window(
@@ -299,12 +299,13 @@ def measure_paper_frame_in_window(
             spots=tuple(box for box in boxes if box.spot),
             bright=frozenset(box.rect for box in boxes),
         )
-    return _result_from_contours(contours, len(contours), reference, parameters), following
+    return _result_from_contours(contours, reference, parameters), following
 
 
 def _result_from_contours(
-    contours: list[np.ndarray], count: int, reference: PaperReference, parameters: PaperParameters
+    contours: list[np.ndarray], reference: PaperReference, parameters: PaperParameters
 ) -> PaperResult:
+    count = len(contours)
     if count < 2:
         return PaperResult(
             status="too_few_contours",
