@@ -671,6 +671,7 @@ def _register_validate(subparsers) -> None:
             "  ipmc validate\n"
             "  ipmc validate --preset large-angle --out validation-large\n"
             "  ipmc validate --preset sweep --frames 61 --scale-px-per-mm 15\n"
+            "  ipmc validate --series 8\n"
             "renders the scene, calibrates its camera from rendered checkerboard views,\n"
             "measures in paper and full mode, prints errors per quantity and per band of\n"
             "bending angle with the targets, and writes DIR/validation.txt and errors.png"
@@ -693,7 +694,20 @@ def _register_validate(subparsers) -> None:
         default=None,
         help="sample-plane scale of the render (default 12.5)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the render")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the render and of the calibration views"
+    )
+    parser.add_argument(
+        "--series",
+        type=_series_value,
+        default=1,
+        metavar="N",
+        help="render, calibrate and measure N independent series (scene and calibration "
+        "seeds SEED..SEED+N-1), each into DIR/series_<k>/ when N > 1, and pool their "
+        "frames for the errors and targets; terms drawn once per series (the calibration, "
+        "the reference frame, the end's offset) are then checked over N draws, and each "
+        "series' coverage and U/|e| is listed below the table",
+    )
     parser.add_argument(
         "--calibration-views",
         type=int,
@@ -701,6 +715,16 @@ def _register_validate(subparsers) -> None:
         help="checkerboard views rendered for the calibration",
     )
     parser.set_defaults(func=_run_validate)
+
+
+def _series_value(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of series, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected at least 1 series, got {value}")
+    return value
 
 
 def _run_validate(args: argparse.Namespace) -> int:
@@ -714,6 +738,7 @@ def _run_validate(args: argparse.Namespace) -> int:
             n_frames=args.frames,
             scale_px_per_mm=args.scale_px_per_mm,
             seed=args.seed,
+            series=args.series,
             calibration_views=args.calibration_views,
             overwrite=args.overwrite,
             on_step=step,

@@ -222,11 +222,27 @@ def run_demo(
 
 
 def calibrate_scene_camera(
-    spec, folder: Path, *, n_views: int = 20, kind: str = "checkerboard"
+    spec, folder: Path, *, n_views: int = 20, kind: str = "checkerboard", seed: int = 0
 ) -> Path:
     """Render board views through the scene's camera, calibrate it, save the model.
 
-    Returns the path of the model (``camera.yaml``).
+    Parameters
+    ----------
+    spec : SceneSpec
+        The scene whose camera is calibrated.
+    folder : Path
+        Receives the rendered views, the true model and ``camera.yaml``.
+    n_views : int
+        Board views rendered and calibrated.
+    kind : {'checkerboard', 'charuco'}
+        The board.
+    seed : int
+        Seed of the views' poses and noise (an independent calibration per seed).
+
+    Returns
+    -------
+    Path
+        The calibrated model (``camera.yaml``).
     """
     from calibration.boards import load_board_spec
     from calibration.solve import calibrate_images
@@ -234,7 +250,7 @@ def calibrate_scene_camera(
     from metrology.synth.camera import scene_camera_model
 
     true_camera = scene_camera_model(spec)
-    write_synthetic_calibration_set(kind, folder, camera=true_camera, n_views=n_views)
+    write_synthetic_calibration_set(kind, folder, camera=true_camera, n_views=n_views, seed=seed)
     board = load_board_spec(folder / "board.yaml")
     result = calibrate_images(sorted(folder.glob("view_*.png")), board)
     model_path = folder / "camera.yaml"

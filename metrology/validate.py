@@ -6,25 +6,38 @@ measured in ``both`` modes with that camera model. Errors are tabulated per
 quantity and per band of bending angle, with the honesty of the reported
 uncertainty: the share of frames with ``|error| <= U`` (k = 2) and the ratio
 of the median U to the median ``|error|``.
+
+Some terms of U are drawn once per series (the camera calibration's error, the
+reference frame's tip and axis, the end model's common offset), so one series
+shows one draw of each. ``series=N`` renders and calibrates N independent
+series (seeds ``seed`` .. ``seed + N - 1``) and pools their frames for the
+checks, with each series' coverage and ratio listed below the table.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from metrology.synth import SceneSpec
 
 __all__ = [
     "ANGLE_BANDS",
     "TARGETS",
     "QuantityErrors",
     "ValidationReport",
+    "check_targets",
     "evaluate",
+    "format_series_table",
     "format_validation_table",
+    "pool_quantities",
     "run_validation",
 ]
 
@@ -79,6 +92,8 @@ class QuantityErrors:
         NaN where the frame gave no number.
     expanded_u : (N,) ndarray or None
         U = 2u where the mode reports it.
+    true_value : (N,) ndarray or None
+        The true value of the quantity (for relative errors), where known.
     """
 
     label: str
@@ -86,6 +101,7 @@ class QuantityErrors:
     theta_deg: np.ndarray
     error: np.ndarray
     expanded_u: np.ndarray | None
+    true_value: np.ndarray | None = None
 
     def select(self, low: float, high: float) -> np.ndarray:
         """Mask of frames with ``low <= |theta| < high``."""
@@ -128,6 +144,13 @@ class ValidationReport:
         The printed table.
     out_dir : Path
     plot : Path or None
+    series : int
+        Independent series rendered, calibrated and measured; ``quantities`` and
+        ``checks`` are over the frames of all of them.
+    per_series : list of list of QuantityErrors
+        Each series' own quantities, in series order (one list when ``series`` is 1).
+    seeds : list of int
+        Scene and calibration seed of each series.
     """
 
     quantities: list[QuantityErrors]
@@ -135,6 +158,9 @@ class ValidationReport:
     table: str
     out_dir: Path
     plot: Path | None
+    series: int = 1
+    per_series: list[list[QuantityErrors]] = field(default_factory=list)
+    seeds: list[int] = field(default_factory=list)
 
 
 def _read(path: Path) -> dict[str, np.ndarray]:
@@ -178,14 +204,33 @@ def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErro
         for true_key, measured_key, u_key, label in pairs:
             if measured_key not in measured:
                 continue
-            error = measured[measured_key] - truth[true_key][index]
+            true_value = truth[true_key][index]
+            error = measured[measured_key] - true_value
             expanded = 2.0 * measured[u_key] if u_key is not None else None
-            quantities.append(QuantityErrors(label, mode, theta, error, expanded))
+            quantities.append(QuantityErrors(label, mode, theta, error, expanded, true_value))
+    return quantities, check_targets(quantities)
+
+
+def check_targets(quantities: Sequence[QuantityErrors]) -> dict[str, tuple[float, float, bool]]:
+    """The accuracy and uncertainty targets of ``full`` mode, on given quantities.
+
+    Parameters
+    ----------
+    quantities : sequence of QuantityErrors
+        As :func:`evaluate` or :func:`pool_quantities` give them. The relative
+        checks (arc length, mean curvature) need their ``true_value`` and are
+        left out without it.
+
+    Returns
+    -------
+    dict of str to (measured, target, passed)
+        Empty when there is no ``full``-mode quantity.
+    """
 
     def full(label: str) -> QuantityErrors:
         return next(q for q in quantities if q.mode == "full" and q.label == label)
 
-    checks: dict[str, tuple[float, float, bool]] = {}
+    checks: dict[str, tuple[float, float]] = {}
     if any(q.mode == "full" for q in quantities):
         ex, ey = full("tip x (mm)").error, full("tip y (mm)").error
         tip = float(np.sqrt(np.nanmean(ex**2 + ey**2)))
@@ -194,15 +239,18 @@ def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErro
             float(np.nanmax(np.abs(full("theta_tip (deg)").error))),
             TARGETS["theta_tip_max_abs_deg"],
         )
-        arc = full("arc length (mm)").error / truth["arc_length_mm"][index]
-        checks["arc length max |error| (relative)"] = (
-            float(np.nanmax(np.abs(arc))),
-            TARGETS["arc_length_max_rel"],
-        )
-        curved = np.abs(theta) >= 30.0
-        if curved.any():
-            true_curvature = truth["mean_curvature_per_mm"][index][curved]
-            rel = full("mean curvature (1/mm)").error[curved] / true_curvature
+        arc_length = full("arc length (mm)")
+        if arc_length.true_value is not None:
+            arc = arc_length.error / arc_length.true_value
+            checks["arc length max |error| (relative)"] = (
+                float(np.nanmax(np.abs(arc))),
+                TARGETS["arc_length_max_rel"],
+            )
+        curvature = full("mean curvature (1/mm)")
+        curved = np.abs(curvature.theta_deg) >= 30.0
+        if curved.any() and curvature.true_value is not None:
+            true_curvature = curvature.true_value[curved]
+            rel = curvature.error[curved] / true_curvature
             checks["mean curvature max |error| (relative, |theta| >= 30 deg)"] = (
                 float(np.nanmax(np.abs(rel))),
                 TARGETS["mean_curvature_max_rel_30deg"],
@@ -223,7 +271,104 @@ def evaluate(truth_csv: Path, measurements_csv: Path) -> tuple[list[QuantityErro
     for name, (value, target) in checks.items():
         passed = value >= target if "share" in name else value <= target
         marked[name] = (value, target, bool(passed))
-    return quantities, marked
+    return marked
+
+
+def pool_quantities(per_series: Sequence[Sequence[QuantityErrors]]) -> list[QuantityErrors]:
+    """Join the quantities of several series into one set over all their frames.
+
+    Parameters
+    ----------
+    per_series : sequence of sequences of QuantityErrors
+        Each series' quantities, as :func:`evaluate` gives them: the same
+        quantities (label and mode) in the same order in every series.
+
+    Returns
+    -------
+    list of QuantityErrors
+        In the first series' order; each array is the concatenation of the
+        series' arrays in series order.
+
+    Raises
+    ------
+    ValueError
+        No series, series with different quantities, or a quantity with U in
+        some series and not in others.
+    """
+    if not per_series:
+        raise ValueError("pool_quantities: no series to pool")
+    first = per_series[0]
+    keys = [(q.label, q.mode) for q in first]
+    for k, quantities in enumerate(per_series[1:], start=1):
+        if [(q.label, q.mode) for q in quantities] != keys:
+            raise ValueError(f"pool_quantities: series {k} has other quantities than series 0")
+
+    def joined(parts: list[np.ndarray | None], what: str) -> np.ndarray | None:
+        if all(part is None for part in parts):
+            return None
+        if any(part is None for part in parts):
+            raise ValueError(f"pool_quantities: {what} is given in some series only")
+        return np.concatenate([np.asarray(part) for part in parts])
+
+    pooled = []
+    for i, (label, mode) in enumerate(keys):
+        parts = [quantities[i] for quantities in per_series]
+        what = f"{label} ({mode})"
+        pooled.append(
+            QuantityErrors(
+                label,
+                mode,
+                np.concatenate([part.theta_deg for part in parts]),
+                np.concatenate([part.error for part in parts]),
+                joined([part.expanded_u for part in parts], f"U of {what}"),
+                joined([part.true_value for part in parts], f"the true value of {what}"),
+            )
+        )
+    return pooled
+
+
+def format_series_table(
+    per_series: Sequence[Sequence[QuantityErrors]], seeds: Sequence[int]
+) -> str:
+    """Each series' share ``|error| <= U`` and median U / median ``|error|``, and the
+    pooled ones, for every ``full``-mode quantity with U.
+
+    Parameters
+    ----------
+    per_series : sequence of sequences of QuantityErrors
+        Each series' quantities, as for :func:`pool_quantities`.
+    seeds : sequence of int
+        The seed of each series (column headings).
+
+    Returns
+    -------
+    str
+    """
+    pooled = {(q.label, q.mode): q for q in pool_quantities(per_series)}
+    width = 13
+    header = f"{'quantity':<24}" + "".join(f"{'seed ' + str(s):>{width}}" for s in seeds)
+    header += f"{'pooled':>{width}}"
+    lines = [
+        "per series (full mode): share |error| <= U, then median U / median |error|",
+        header,
+        "-" * len(header),
+    ]
+
+    def cell(q: QuantityErrors) -> str:
+        summary = q.summary()
+        if math.isnan(summary["coverage"]):
+            return f"{'n/a':>{width}}"
+        return f"{100 * summary['coverage']:>7.0f}%{summary['u_ratio']:>5.1f}"
+
+    names = sorted(
+        (q.label, i)
+        for i, q in enumerate(per_series[0])
+        if q.mode == "full" and q.expanded_u is not None
+    )
+    for label, i in names:
+        row = "".join(cell(quantities[i]) for quantities in per_series)
+        lines.append(f"{label:<24}" + row + cell(pooled[(label, "full")]))
+    return "\n".join(lines)
 
 
 def format_validation_table(
@@ -277,9 +422,13 @@ def format_validation_table(
     return "\n".join(lines)
 
 
-def plot_errors(quantities: list[QuantityErrors], path: Path) -> Path:
+def plot_errors(quantities: list[QuantityErrors], path: Path, *, join: bool = True) -> Path:
     """Error against true theta_tip for displacement and chord angle, both modes, and
-    full mode's theta_tip, tip position and arc length, with U bands."""
+    full mode's theta_tip, tip position and arc length, with U bands.
+
+    ``join=False`` draws the points without lines (pooled series, whose frames
+    share angles).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -297,7 +446,7 @@ def plot_errors(quantities: list[QuantityErrors], path: Path) -> Path:
             axis.plot(
                 q.theta_deg[order],
                 q.error[order],
-                "o-",
+                "o-" if join else "o",
                 color=colour,
                 markersize=3,
                 linewidth=0.8,
@@ -332,6 +481,7 @@ def run_validation(
     n_frames: int | None = None,
     scale_px_per_mm: float | None = None,
     seed: int = 0,
+    series: int = 1,
     calibration_views: int = 20,
     camera_path: Path | None = None,
     on_step: Callable[[str, int | None], None] | None = None,
@@ -344,46 +494,128 @@ def run_validation(
     Parameters
     ----------
     out_dir : Path
-        Receives ``scene/``, ``calibration/``, ``measured/``, ``validation.txt``
-        and ``errors.png``; must not exist or be empty.
+        Receives ``scene/``, ``calibration/``, ``measured/`` (one series) or
+        ``series_<k>/scene/``, ``series_<k>/calibration/``, ``series_<k>/measured/``
+        (several), and ``validation.txt`` and ``errors.png``; must not exist or
+        be empty.
     preset : str
         Scene preset (``'sweep'``, ``'large-angle'``, ``'paper'``).
-    n_frames, scale_px_per_mm, seed
+    n_frames, scale_px_per_mm
         Passed to :func:`metrology.synth.make_preset`.
+    seed : int
+        Seed of the first series' scene and calibration views; series ``k``
+        uses ``seed + k`` for both.
+    series : int
+        Independent series to render, calibrate and measure (at least 1). The
+        errors and checks are over the frames of all series pooled.
     calibration_views : int
-        Checkerboard views rendered and calibrated.
+        Checkerboard views rendered and calibrated (per series).
     camera_path : Path, optional
-        Use this camera model (of the presets' camera) instead of calibrating.
+        Use this camera model (of the presets' camera) for every series instead
+        of calibrating.
     on_step, on_frame : callable, optional
         Progress callbacks.
     plot : bool
-        Write ``errors.png``.
+        Write ``errors.png`` (of the pooled frames).
     overwrite : bool
         Replace the results of an earlier validation in ``out_dir``.
 
     Returns
     -------
     ValidationReport
+
+    Raises
+    ------
+    ValueError
+        ``series`` is less than 1.
+    """
+    from metrology.results import prepare_output_folder
+
+    if series < 1:
+        raise ValueError(f"series must be at least 1, got {series}")
+    step = on_step or (lambda description, total: None)
+    tick = on_frame or (lambda: None)
+    out_dir = prepare_output_folder(Path(out_dir), overwrite=overwrite, marker="validation.txt")
+    seeds = [seed + k for k in range(series)]
+    per_series = []
+    for k, series_seed in enumerate(seeds):
+        folder = out_dir if series == 1 else out_dir / f"series_{k}"
+        prefix = "" if series == 1 else f"series {k + 1}/{series}: "
+        spec, used_camera, quantities = _validate_series(
+            folder,
+            preset=preset,
+            n_frames=n_frames,
+            scale_px_per_mm=scale_px_per_mm,
+            seed=series_seed,
+            calibration_views=calibration_views,
+            camera_path=camera_path,
+            step=lambda description, total, prefix=prefix: step(prefix + description, total),
+            tick=tick,
+        )
+        per_series.append(quantities)
+    quantities = pool_quantities(per_series)
+    checks = check_targets(quantities)
+    table = format_validation_table(quantities, checks)
+    geometry = (
+        f"{spec.image_width_px}x{spec.image_height_px} px, "
+        f"{spec.fx_px / spec.distance_mm:.2f} px/mm at the strip"
+    )
+    if series == 1:
+        heading = (
+            f"validation on '{preset}': {spec.n_frames} frames, {geometry}, "
+            f"camera model {used_camera}\n"
+        )
+    else:
+        if camera_path is None:
+            drawn = "scene and calibration"
+            camera = f"camera calibrated per series ({out_dir}/series_<k>/calibration/camera.yaml)"
+        else:
+            drawn, camera = "scene", f"camera model {camera_path}"
+        n_pooled = len(quantities[0].error) if quantities else 0
+        heading = (
+            f"validation on '{preset}': {series} series pooled, {n_pooled} frames "
+            f"({spec.n_frames} per series), seeds {seeds[0]}..{seeds[-1]} ({drawn}), "
+            f"{geometry}, {camera}\n"
+        )
+    table = heading + table
+    if series > 1:
+        table += "\n\n" + format_series_table(per_series, seeds)
+    (out_dir / "validation.txt").write_text(table + "\n")
+    figure = plot_errors(quantities, out_dir / "errors.png", join=series == 1) if plot else None
+    return ValidationReport(quantities, checks, table, out_dir, figure, series, per_series, seeds)
+
+
+def _validate_series(
+    folder: Path,
+    *,
+    preset: str,
+    n_frames: int | None,
+    scale_px_per_mm: float | None,
+    seed: int,
+    calibration_views: int,
+    camera_path: Path | None,
+    step: Callable[[str, int | None], None],
+    tick: Callable[[], None],
+) -> tuple[SceneSpec, Path, list[QuantityErrors]]:
+    """One series into ``folder``: render, calibrate (seed ``seed``), measure, evaluate.
+
+    Returns the scene's spec, the camera model's path and the quantities.
     """
     from calibration.model import load_camera_model
     from metrology.demo import calibrate_scene_camera
     from metrology.frames import open_frames
     from metrology.full import FullParameters
     from metrology.pipeline import MeasureSettings, run_measurement
-    from metrology.results import prepare_output_folder
     from metrology.synth import make_preset, write_scene
     from metrology.undistortion import FrameUndistorter
 
-    step = on_step or (lambda description, total: None)
-    tick = on_frame or (lambda: None)
-    out_dir = prepare_output_folder(Path(out_dir), overwrite=overwrite, marker="validation.txt")
     spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
     step(f"render {preset}", spec.n_frames)
-    scene = write_scene(spec, out_dir / "scene", progress=lambda done, total: tick())
+    scene = write_scene(spec, folder / "scene", progress=lambda done, total: tick())
     if camera_path is None:
         step("calibrate", None)
         camera_path = calibrate_scene_camera(
-            spec, out_dir / "calibration", n_views=calibration_views
+            spec, folder / "calibration", n_views=calibration_views, seed=seed
         )
     camera = load_camera_model(camera_path)
     source = open_frames(scene.folder, fps=spec.fps)
@@ -399,16 +631,7 @@ def run_validation(
     )
     step("measure (paper and full)", len(source))
     summary = run_measurement(
-        source, out_dir / "measured", settings, progress=lambda measured: tick()
+        source, folder / "measured", settings, progress=lambda measured: tick()
     )
-    quantities, checks = evaluate(scene.truth_csv, summary.out_dir / "measurements.csv")
-    table = format_validation_table(quantities, checks)
-    heading = (
-        f"validation on '{preset}': {spec.n_frames} frames, {spec.image_width_px}x"
-        f"{spec.image_height_px} px, {spec.fx_px / spec.distance_mm:.2f} px/mm at the strip, "
-        f"camera model {camera_path}\n"
-    )
-    table = heading + table
-    (out_dir / "validation.txt").write_text(table + "\n")
-    figure = plot_errors(quantities, out_dir / "errors.png") if plot else None
-    return ValidationReport(quantities, checks, table, out_dir, figure)
+    quantities, _ = evaluate(scene.truth_csv, summary.out_dir / "measurements.csv")
+    return spec, camera_path, quantities
