@@ -37,7 +37,12 @@ import sys
 
 import numpy as np
 
-from metrology.full import FullParameters, full_reference, measure_full_frame
+from metrology.full import (
+    END_TANGENT_MODEL_RAD,
+    FullParameters,
+    full_reference,
+    measure_full_frame,
+)
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
 
@@ -66,19 +71,27 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seeds", type=int, default=12, help="noise seeds per frame")
     parser.add_argument(
+        "--clamp-angles",
+        default="0",
+        help="clamp angles in degrees, dealt to the seeds in turn (e.g. -6,-3,0,3,6: the "
+        "strip's edges then cross the pixel grid at other phases)",
+    )
+    parser.add_argument(
         "--frames",
         default="1,3,5,7,9,11,13,15,17,19,21,23,25,27,29,30",
         help="sweep frames (0-30, 10 degrees apart)",
     )
     args = parser.parse_args(argv)
     frames = [int(part) for part in args.frames.split(",")]
+    clamp_angles = [float(part) for part in args.clamp_angles.split(",")]
     errors = {(f, q): [] for f in frames for q in QUANTITIES}
     reported = {(f, q): [] for f in frames for q in QUANTITIES}
     axis, u_axis, clamp, u_clamp, theta = [], [], [], [], {}
     tip_px: dict[int, list[np.ndarray]] = {f: [] for f in frames}
     arc_px: dict[int, list[float]] = {f: [] for f in frames}
     for seed in range(1, args.seeds + 1):
-        spec = make_preset("sweep", n_frames=31, seed=seed)
+        angle = clamp_angles[(seed - 1) % len(clamp_angles)]
+        spec = make_preset("sweep", n_frames=31, seed=seed, clamp_angle_deg=angle, check=False)
         scale = spec.scale_px_per_mm_sample_plane
         background = render_background(spec)
         parameters = FullParameters(
@@ -91,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             parameters=parameters,
             camera=scene_camera_model(spec),
         )
-        axis.append(reference.phi0_rad)
+        axis.append(reference.phi0_rad - math.radians(angle))
         u_axis.append(reference.u_phi0_rad)
         clamp.append(reference.clamp_px[0] - spec.clamp_u_px)
         u_clamp.append(reference.u_clamp_px)
@@ -99,13 +112,18 @@ def main(argv: list[str] | None = None) -> int:
             image, truth = render_frame(spec, frame, background=background)
             result = measure_full_frame(image, reference, parameters=parameters)
             theta[frame] = truth.theta_tip_deg
+            # In the strip's own frame (the clamp turned back to vertical), where the
+            # true tip tangent is theta_tip.
             tip_px[frame].append(
                 scale
-                * np.array(
-                    [
-                        result.values["tip_x_mm"] - truth.tip_x_mm,
-                        result.values["tip_y_mm"] - truth.tip_y_mm,
-                    ]
+                * _turn_back(
+                    np.array(
+                        [
+                            result.values["tip_x_mm"] - truth.tip_x_mm,
+                            result.values["tip_y_mm"] - truth.tip_y_mm,
+                        ]
+                    ),
+                    math.radians(angle),
                 )
             )
             arc_px[frame].append(scale * (result.values["arc_length_mm"] - truth.arc_length_mm))
@@ -113,7 +131,10 @@ def main(argv: list[str] | None = None) -> int:
                 errors[frame, name].append(result.values[name] - getattr(truth, name))
                 reported[frame, name].append(result.values[f"{name}_u"])
         print(f"seed {seed}/{args.seeds} measured", file=sys.stderr)
-    print(f"{args.seeds} noise seeds, true camera model; error = measured - true")
+    print(
+        f"{args.seeds} noise seeds, clamp angles {args.clamp_angles} deg, true camera model; "
+        "error = measured - true"
+    )
     print(
         f"reference axis phi(0): mean {np.mean(axis):+.2e} rad, std {np.std(axis, ddof=1):.2e}, "
         f"mean u {np.mean(u_axis):.2e}"
@@ -142,8 +163,26 @@ def main(argv: list[str] | None = None) -> int:
             f"  {name:24} {np.sqrt(np.mean(e**2)):10.5f} {np.median(u):10.5f} "
             f"{np.mean(e <= 2 * u):7.2f} {2 * np.median(u) / np.median(e):6.2f}"
         )
+    theta_e = np.radians(np.concatenate([errors[frame, "theta_tip_deg"] for frame in frames]))
+    theta_u = np.radians(np.concatenate([reported[frame, "theta_tip_deg"] for frame in frames]))
     print_end_model(frames, theta, tip_px, arc_px, float(np.mean(axis)))
+    # What theta_tip's u lacks: the spline's end tangents amplify the points'
+    # small shape-dependent biases, which the residual scatter does not show.
+    # (The reported u already carries the term: take it out to measure it.)
+    fit_u2 = np.clip(theta_u**2 - END_TANGENT_MODEL_RAD**2, 0.0, None)
+    tangent_model = math.sqrt(max(float(np.mean(theta_e**2) - np.mean(fit_u2)), 0.0))
+    print(
+        f"  theta_tip beyond the fit's own u (END_TANGENT_MODEL_RAD): rms error "
+        f"{np.sqrt(np.mean(theta_e**2)):.2e} rad, rms u of the fit "
+        f"{np.sqrt(np.mean(fit_u2)):.2e}, missing {tangent_model:.2e} rad"
+    )
     return 0
+
+
+def _turn_back(vector: np.ndarray, angle_rad: float) -> np.ndarray:
+    """``vector`` turned by ``-angle_rad`` (angles from +y towards +x)."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([vector[0] * c - vector[1] * s, vector[1] * c + vector[0] * s])
 
 
 def print_end_model(
@@ -204,6 +243,34 @@ def print_end_model(
         f"from {arc_bias.min():+.4f} to {arc_bias.max():+.4f}"
     )
     print(f"  reference axis bias (AXIS_MODEL_RAD): {axis_bias_rad:+.2e} rad")
+    shared, residual = series_along_offsets(tip_px, tangent)
+    print(
+        f"  along-tangent offset shared by a series' frames (END_SHARED_PX): mean "
+        f"{shared.mean():+.4f}, std over seeds {shared.std(ddof=1):.4f}, rms "
+        f"{np.sqrt(np.mean(shared**2)):.4f}; along-tangent bias left after it "
+        f"(END_FRAME_PX): rms {np.sqrt(np.mean(residual**2)):.4f}"
+    )
+
+
+def series_along_offsets(
+    tip_px: dict[int, list[np.ndarray]], tangent: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each seed's tip errors fitted as ``c + b t_f``: a common offset c and an offset
+    b along every frame's own tip tangent, the same in all the seed's frames.
+
+    Returns the b of each seed (px) and, per frame, the along-tangent error left
+    after it, averaged over seeds (the shape-dependent bias, px).
+    """
+    errors = np.stack([np.asarray(tip_px[f]) for f in tip_px], axis=1)  # (seeds, F, 2)
+    n_frames = errors.shape[1]
+    design = np.zeros((2 * n_frames, 3))
+    design[:, 0] = tangent.reshape(-1)
+    design[0::2, 1] = 1.0
+    design[1::2, 2] = 1.0
+    solution = np.linalg.lstsq(design, errors.reshape(errors.shape[0], -1).T, rcond=None)[0]
+    left = errors - (design @ solution).T.reshape(errors.shape)
+    along_left = np.sum(left.mean(axis=0) * tangent, axis=1)
+    return solution[0], along_left
 
 
 if __name__ == "__main__":

@@ -15,7 +15,10 @@ Steps (all in image pixels):
    centerline starts at C (on the top image edge where the strip enters) and
    is extended along its end tangent to where the strip's integrated darkness
    falls to half its value on the body: for a blurred square end, that is the
-   true end.
+   true end. The body's points are then measured on beyond the trimmed
+   skeleton, across the tail's quadratic, to :data:`END_MARGIN_THICKNESSES` of
+   a thickness before the tip, so that the end tangent is measured rather than
+   extrapolated.
 
 The result carries the localisation uncertainty of the tip along the strip
 and the scatter of the refined points across it.
@@ -34,7 +37,13 @@ from scipy.sparse import csgraph
 from metrology.errors import MetrologyError
 from metrology.segmentation import pixel_indices
 
-__all__ = ["CenterlineError", "CenterlinePx", "extract_centerline", "skeleton_main_path"]
+__all__ = [
+    "END_MARGIN_THICKNESSES",
+    "CenterlineError",
+    "CenterlinePx",
+    "extract_centerline",
+    "skeleton_main_path",
+]
 
 
 class CenterlineError(MetrologyError):
@@ -563,6 +572,7 @@ def extract_centerline(
     across = float(np.sqrt(np.mean(np.sum((points - smooth) ** 2, axis=1))))
 
     tip, u_tip = _find_tip(sampled, points, offsets, background, thickness, blur_sigma_px)
+    points = _extend_to_tip(sampled, points, tip, offsets, thickness, blur_sigma_px, spacing_px)
     clamp = np.asarray(clamp_px, dtype=float)
     # Join C to the body: drop body points above the top edge side of C.
     start = 0
@@ -594,6 +604,78 @@ def _end_direction(points: np.ndarray, span: int = 8) -> np.ndarray:
     if np.dot(direction, tail[-1] - tail[0]) < 0:
         direction = -direction
     return direction
+
+
+#: Where the body's points stop short of the tip, in strip thicknesses: profiles
+#: across the strip closer to its end than that would straddle the end's blur.
+END_MARGIN_THICKNESSES = 0.3
+
+
+@dataclass(frozen=True)
+class _TailCurve:
+    """The strip's last points as a quadratic, ``across = q(along)``, about ``anchor``."""
+
+    anchor: np.ndarray
+    direction: np.ndarray
+    normal: np.ndarray
+    coefficients: np.ndarray
+
+    def at(self, along: np.ndarray) -> np.ndarray:
+        """Points of the curve at distances ``along`` beyond the anchor."""
+        across = np.polyval(self.coefficients, along)
+        return self.anchor + along[:, None] * self.direction + across[:, None] * self.normal
+
+    def normals(self, along: np.ndarray) -> np.ndarray:
+        """Unit normals of the curve at ``along``."""
+        slope = np.polyval(np.polyder(self.coefficients), along)
+        tangents = self.direction[None, :] + slope[:, None] * self.normal[None, :]
+        tangents /= np.hypot(tangents[:, 0], tangents[:, 1])[:, None]
+        return np.column_stack([-tangents[:, 1], tangents[:, 0]])
+
+
+def _tail_curve(points: np.ndarray, thickness: float) -> _TailCurve:
+    """The quadratic through the last three thicknesses of points (a line for fewer
+    than five)."""
+    span = int(max(3.0 * thickness, 6.0))
+    direction = _end_direction(points, span=span)
+    normal = np.array([-direction[1], direction[0]])
+    tail = points[-min(span, points.shape[0]) :]
+    anchor = tail[-1]
+    if tail.shape[0] >= 5:
+        coefficients = np.polyfit((tail - anchor) @ direction, (tail - anchor) @ normal, 2)
+    else:
+        coefficients = np.zeros(3)
+    return _TailCurve(anchor, direction, normal, coefficients)
+
+
+def _extend_to_tip(
+    grey: np.ndarray,
+    points: np.ndarray,
+    tip: np.ndarray,
+    offsets: np.ndarray,
+    thickness: float,
+    blur_sigma_px: float,
+    spacing_px: float,
+) -> np.ndarray:
+    """The body's points continued from its last point to near the tip, measured.
+
+    The skeleton stops about half a thickness short of the end and its last pixels
+    are trimmed, so the refined points end 4 to 8 px before the tip, and the shape's
+    end tangent would be carried over that gap. Profiles across the tail's
+    quadratic at ``spacing_px`` steps, up to :data:`END_MARGIN_THICKNESSES` of a
+    thickness before the tip, are refined as the body's are.
+    """
+    curve = _tail_curve(points, thickness)
+    reach = float((tip - curve.anchor) @ curve.direction) - END_MARGIN_THICKNESSES * thickness
+    along = np.arange(spacing_px, reach + 1e-9, spacing_px)
+    if along.size == 0:
+        return points
+    centres = curve.at(along)
+    normals = curve.normals(along)
+    u = centres[:, 0, None] + offsets[None, :] * normals[:, 0, None]
+    v = centres[:, 1, None] + offsets[None, :] * normals[:, 1, None]
+    shift, good = _profile_centres(_sample(grey, u, v), offsets, thickness, blur_sigma_px)
+    return np.vstack([points, (centres + shift[:, None] * normals)[good]])
 
 
 def _find_tip(

@@ -139,7 +139,9 @@ class FullReference:
     tip0_mm : (2,) ndarray
         T(0).
     tip0_cov_mm2 : (2, 2) ndarray
-        Its random localisation covariance (without the scale and end-model terms).
+        Its localisation covariance: the noise and the per-frame end term
+        (:data:`END_FRAME_PX` along its tangent), without the scale, the clamp and
+        the end offsets common to every frame.
     tip0_tangent : (2,) ndarray
         Unit tangent at T(0): the end-model offset acts along it.
     u_calibration_px : float
@@ -155,6 +157,9 @@ class FullReference:
         shorter is flagged (the strip does not stretch).
     axis_method, axis_stretch_mm : str, float
         How the axis was found (:class:`ReferenceAxis`).
+    axis_offset_mm, u_axis_offset_mm : float
+        Where the axis's parabola passed C (:attr:`ReferenceAxis.offset_mm`), when
+        C was measured; C is then moved onto it, so a final reference has about 0.
     plane_converter : callable or None
         Undistorted pixels to sample-plane mm through a plane board's homography
         (:mod:`metrology.plane`); None converts with the scale.
@@ -178,6 +183,8 @@ class FullReference:
     length0_mm: float = 0.0
     axis_method: str = "spline"
     axis_stretch_mm: float = 0.0
+    axis_offset_mm: float = 0.0
+    u_axis_offset_mm: float = 0.0
 
     def points_to_mm(self, points_px: np.ndarray) -> np.ndarray:
         """Sample-plane mm of frame pixels (lens-corrected, relative to C)."""
@@ -580,6 +587,10 @@ def _reaches_inner_edge(
     )
 
 
+#: Smallest standard uncertainty given to a measured C, px.
+CLAMP_MIN_U_PX = 0.01
+
+
 def _refine_clamp(
     centerline: CenterlinePx, coarse: tuple[float, float]
 ) -> tuple[np.ndarray, float]:
@@ -594,23 +605,37 @@ def _refine_clamp(
     u_clamp = (
         float(np.std(residual, ddof=2) / np.sqrt(near.shape[0])) if near.shape[0] > 3 else 0.5
     )
-    return np.array([slope * coarse[1] + intercept, coarse[1]]), max(u_clamp, 0.01)
+    return np.array([slope * coarse[1] + intercept, coarse[1]]), max(u_clamp, CLAMP_MIN_U_PX)
 
 
 #: The tip's end model, px. The half-darkness crossing takes the strip's end as
-#: square and the blur as symmetric; against rendered truth (``ipmc validate``)
-#: its error has two parts. One moves the tip alike in every frame, in image
-#: coordinates (it cancels in displacements and in the tip path): END_COMMON_PX.
-#: The other varies with the strip's shape and acts along each frame's own tip
-#: tangent: END_FRAME_PX. Together they are about a tenth of a pixel.
-END_COMMON_PX = 0.05
-END_FRAME_PX = 0.04
-END_MODEL_PX = math.hypot(END_COMMON_PX, END_FRAME_PX)
+#: square and the blur as symmetric; against rendered truth
+#: (``benchmarks.error_budget``) its error has three parts. One moves the tip alike
+#: in every frame, in image coordinates (it cancels in displacements and in the tip
+#: path): END_COMMON_PX. One is the same length in every frame of a series but acts
+#: along each frame's own tip tangent, as if the strip were a little longer or
+#: shorter: END_SHARED_PX. It does not cancel: in a displacement it is
+#: ``b (t - t(0))``, and along the tip path it adds up over every turn of the
+#: trajectory. The rest varies with the strip's shape, along the tip tangent:
+#: END_FRAME_PX. Together they are about a tenth of a pixel.
+END_COMMON_PX = 0.04
+END_SHARED_PX = 0.04
+END_FRAME_PX = 0.043
+END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
 #: The arc length's end-model term, px: the along-strip error of the tip, plus the
 #: fit's shortening of tightly curled strips (measured from +0.06 px straight to
 #: -0.17 px at 300 degrees against rendered truth).
 ARC_END_MODEL_PX = 0.1
+
+
+#: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
+#: centerline points' small shape-dependent biases (hundredths of a pixel), which
+#: the residual scatter behind the fit's own u does not show. Against rendered truth
+#: (``benchmarks.error_budget``, the "missing" figure) the reported u alone covers
+#: the error of a strip clamped 3 or 6 degrees off vertical; clamped vertical, the
+#: pixel grid's phase drifts slowly along the root and 1.7e-3 rad is missing.
+END_TANGENT_MODEL_RAD = 1.7e-3
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -654,12 +679,19 @@ class ReferenceAxis:
         shape's own tangent at C (a strip curved right from the clamp).
     stretch_mm : float
         Length of the stretch used (the spline: 0).
+    offset_mm, u_offset_mm : float
+        Where the parabola meets C's line across the strip, from C (positive
+        along the normal ``(cos phi0, -sin phi0)``), and its standard uncertainty:
+        how far C sits off the centerline the stretch's points describe (the
+        spline: 0, 0).
     """
 
     phi0_rad: float
     u_phi0_rad: float
     method: str
     stretch_mm: float = 0.0
+    offset_mm: float = 0.0
+    u_offset_mm: float = 0.0
 
 
 def reference_axis(body_mm: np.ndarray, shape: ShapeFit, knot_spacing_mm: float) -> ReferenceAxis:
@@ -727,6 +759,8 @@ def reference_axis(body_mm: np.ndarray, shape: ShapeFit, knot_spacing_mm: float)
         u_phi0_rad=math.hypot(u_slope / (1.0 + slope**2), AXIS_MODEL_RAD),
         method="parabola",
         stretch_mm=stretch_mm,
+        offset_mm=float(coefficients[0]),
+        u_offset_mm=math.sqrt(max(float(covariance[0, 0]), 0.0)),
     )
 
 
@@ -881,6 +915,46 @@ def full_reference(
         clamp, u_clamp = _refine_clamp(centerline, coarse)
     else:
         clamp, u_clamp = np.asarray(parameters.clamp_px, float), 0.5
+    reference = _reference_at_clamp(
+        image, parameters, clamp, u_clamp, threshold, scale, circle, undistort, camera, frame_name
+    )
+    if parameters.clamp_px is None and reference.axis_method == "parabola":
+        # C was placed from the first few body points, whose sub-pixel error swings
+        # with the pixel grid's phase along the strip; the axis's parabola averages
+        # it over the whole straight stretch. Move C onto that line along the top
+        # edge, so that every frame's centerline starts where its points lead.
+        offset_px = reference.axis_offset_mm * reference.scale.scale_px_per_mm
+        phi0 = reference.phi0_rad
+        shift = offset_px / math.cos(phi0)
+        u_offset_px = reference.u_axis_offset_mm * reference.scale.scale_px_per_mm
+        reference = _reference_at_clamp(
+            image,
+            parameters,
+            clamp + np.array([shift, 0.0]),
+            max(u_offset_px, CLAMP_MIN_U_PX),
+            threshold,
+            scale,
+            circle,
+            undistort,
+            camera,
+            frame_name,
+        )
+    return reference
+
+
+def _reference_at_clamp(
+    image: np.ndarray,
+    parameters: FullParameters,
+    clamp: np.ndarray,
+    u_clamp: float,
+    threshold: float,
+    scale: Scale | None,
+    circle: CircleDetection | None,
+    undistort: Callable[[np.ndarray], np.ndarray] | None,
+    camera: Any | None,
+    frame_name: str,
+) -> FullReference:
+    """The reference frame measured with C at ``clamp`` (distorted px)."""
     clamp_undistorted = (
         np.asarray(undistort(clamp[None, :]), float)[0] if undistort is not None else clamp
     )
@@ -939,6 +1013,8 @@ def full_reference(
         u_phi0_rad=axis.u_phi0_rad,
         axis_method=axis.method,
         axis_stretch_mm=axis.stretch_mm,
+        axis_offset_mm=axis.offset_mm,
+        u_axis_offset_mm=axis.u_offset_mm,
         tip0_mm=result.tip_mm,
         tip0_cov_mm2=result.tip_cov_mm2,
         tip0_tangent=result.tip_tangent,
@@ -1100,7 +1176,7 @@ def measure_full_frame(
         shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=_knot_spacing_mm(parameters, s))
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
-    u_theta = shape.u_theta_tip_rad
+    u_theta = math.hypot(shape.u_theta_tip_rad, END_TANGENT_MODEL_RAD)
     u_kappa_max = shape.u_max_curvature_per_mm
 
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
@@ -1117,7 +1193,13 @@ def measure_full_frame(
         + (reference.u_calibration_px / s) ** 2 * np.eye(2)
     )
     common_cov = (END_COMMON_PX / s) ** 2 * np.eye(2)
-    tip_cov_total = tip_cov + common_cov + (reference.u_clamp_px / s) ** 2 * np.eye(2)
+    u_shared = END_SHARED_PX / s
+    tip_cov_total = (
+        tip_cov
+        + common_cov
+        + u_shared**2 * np.outer(tangent, tangent)
+        + (reference.u_clamp_px / s) ** 2 * np.eye(2)
+    )
     calibration = _calibration_spread(reference, centerline, s)
     if calibration is not None:
         tip_cov_total = tip_cov_total + calibration["tip_cov"]
@@ -1135,7 +1217,13 @@ def measure_full_frame(
     # The reference frame itself, measured again, gives T(0) to the last bit: its
     # displacement is zero with nothing uncertain about it.
     is_reference = reference.length0_mm > 0 and np.array_equal(tip, reference.tip0_mm)
-    displacement_cov = np.zeros((2, 2)) if is_reference else tip_cov + reference.tip0_cov_mm2
+    # The shared end offset b moves T by b t and T(0) by b t(0).
+    shared_step = tangent - reference.tip0_tangent
+    displacement_cov = (
+        np.zeros((2, 2))
+        if is_reference
+        else tip_cov + reference.tip0_cov_mm2 + u_shared**2 * np.outer(shared_step, shared_step)
+    )
     if calibration is not None and "displacement_cov" in calibration and not is_reference:
         displacement_cov = displacement_cov + calibration["displacement_cov"]
     length = float(np.hypot(*displacement))
@@ -1168,7 +1256,12 @@ def measure_full_frame(
     values["theta_tip_deg_u"] = math.degrees(u_theta)
 
     gamma, u_gamma = _chord_angle(
-        reference.tip0_mm, reference.tip0_cov_mm2, tip, tip_cov, common_cov
+        reference.tip0_mm,
+        reference.tip0_cov_mm2,
+        tip,
+        tip_cov,
+        common_cov,
+        shared_offset=u_shared * np.concatenate([reference.tip0_tangent, tangent]),
     )
     if calibration is not None and "u_chord_deg" in calibration:
         u_gamma = math.hypot(u_gamma, calibration["u_chord_deg"])
@@ -1278,11 +1371,13 @@ def _chord_angle(
     tip: np.ndarray,
     cov: np.ndarray,
     common_cov: np.ndarray,
+    shared_offset: np.ndarray | None = None,
 ) -> tuple[float, float]:
     """The paper's gamma at C (the origin) from sub-pixel tips, and its uncertainty.
 
     ``cov0`` and ``cov`` are the tips' own covariances; ``common_cov`` that of
-    an offset that moves both tips together.
+    an offset that moves both tips together; ``shared_offset`` (4,) how one
+    standard deviation of the shared end offset moves (T(0), T).
     """
 
     gamma = _gamma_deg
@@ -1298,6 +1393,8 @@ def _chord_angle(
     covariance = np.zeros((4, 4))
     covariance[:2, :2], covariance[2:, 2:] = cov0, cov
     covariance += np.block([[common_cov, common_cov], [common_cov, common_cov]])
+    if shared_offset is not None:
+        covariance += np.outer(shared_offset, shared_offset)
     return value, math.sqrt(max(float(gradient @ covariance @ gradient), 0.0))
 
 
@@ -1309,7 +1406,9 @@ class TipPath:
     ``(d_i - d_(i+1)) . dT_i``, with ``d_i`` the unit direction of the step into
     it: along a smooth trajectory the interior tips' errors nearly cancel and
     only the ends and the turns count. Each tip's localisation covariance is
-    propagated so.
+    propagated so. The end offset shared by every frame (``b t_i`` along each
+    tip's tangent, :data:`END_SHARED_PX`) does not average out: it moves P by
+    ``b sum_i t_i . (d_i - d_(i+1))``, which grows with the trajectory's turning.
     """
 
     tips: list[np.ndarray] = field(default_factory=list)
@@ -1317,20 +1416,32 @@ class TipPath:
     length_mm: float = 0.0
     _settled_variance: float = 0.0
     _last_direction: np.ndarray | None = None
+    _last_tangent: np.ndarray | None = None
+    _settled_shared: float = 0.0
     _last_draws: np.ndarray | None = None
     _draw_lengths: np.ndarray | None = None
 
     def advance(
-        self, tip: np.ndarray, covariance: np.ndarray, tip_draws: np.ndarray | None = None
+        self,
+        tip: np.ndarray,
+        covariance: np.ndarray,
+        tip_draws: np.ndarray | None = None,
+        *,
+        tangent: np.ndarray | None = None,
+        u_shared_mm: float = 0.0,
     ) -> tuple[float, float]:
         """Add the next frame's tip; return the path length so far and its u (mm).
 
         ``tip_draws`` (K, 2) are the tip under the calibration's drawn lenses: the
         path is followed under each, and their spread is the calibration's share.
+        ``tangent`` is the unit tip tangent along which the shared end offset, of
+        standard uncertainty ``u_shared_mm``, acts.
         """
         tip = np.asarray(tip, float)
+        tangent = np.zeros(2) if tangent is None else np.asarray(tangent, float)
         if not self.tips:
             self.tips, self.covariances = [tip], [covariance]
+            self._last_tangent = tangent
             self._last_draws = tip_draws
             if tip_draws is not None:
                 self._draw_lengths = np.zeros(tip_draws.shape[0])
@@ -1344,9 +1455,12 @@ class TipPath:
         before = self._last_direction if self._last_direction is not None else np.zeros(2)
         gradient = before - direction
         self._settled_variance += float(gradient @ previous_cov @ gradient)
+        self._settled_shared += float(self._last_tangent @ gradient)
         self._last_direction = direction
+        self._last_tangent = tangent
         self.tips, self.covariances = [tip], [covariance]
         variance = self._settled_variance + float(direction @ covariance @ direction)
+        variance += (u_shared_mm * (self._settled_shared + float(tangent @ direction))) ** 2
         if tip_draws is not None and self._last_draws is not None:
             steps = tip_draws - self._last_draws
             self._draw_lengths = self._draw_lengths + np.hypot(steps[:, 0], steps[:, 1])
@@ -1367,6 +1481,7 @@ def _shape_quantities(
     *,
     tip_offset: np.ndarray | None = None,
     length_offset: float = 0.0,
+    theta_offset: float = 0.0,
 ) -> dict[str, float]:
     """The scalar quantities of one fitted shape (no uncertainties); ``tip_offset``
     and ``length_offset`` are end-model errors the fit does not see."""
@@ -1377,14 +1492,15 @@ def _shape_quantities(
     axis = np.array([math.sin(phi0), math.cos(phi0)])
     axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
     length = shape.length_mm + length_offset
-    mean_k = shape.theta_tip_rad / length
+    theta = shape.theta_tip_rad + theta_offset
+    mean_k = theta / length
     return {
         "tip_x_mm": float(tip[0]),
         "tip_y_mm": float(tip[1]),
         "displacement_mm": float(np.hypot(*displacement)),
         "deflection_mm": float(displacement @ axis_normal),
         "axial_mm": float(displacement @ axis),
-        "theta_tip_deg": math.degrees(shape.theta_tip_rad),
+        "theta_tip_deg": math.degrees(theta),
         "chord_angle_deg": _gamma_deg(tip0, tip),
         "arc_length_mm": length,
         "mean_curvature_per_mm": mean_k,
@@ -1406,8 +1522,10 @@ def monte_carlo_uncertainties(
     Each draw perturbs every input of the first-order budget by its own
     distribution and measures again: the points across the curve by Gaussian
     noise with the residuals' autocorrelation, the tip along the strip (its
-    localisation and the end model, the latter shared with T(0)), the clamp,
-    the scale, and T(0) by its covariance; the shape is then fitted anew.
+    localisation, the end model's per-frame part, and its shared offset, which
+    moves T(0) along its own tangent by the same amount), the end model's common
+    offset, the clamp, the scale, and T(0) by its covariance; the shape is then
+    fitted anew, and theta_tip moved by the end-tangent model term.
 
     Parameters
     ----------
@@ -1446,9 +1564,10 @@ def monte_carlo_uncertainties(
     factor = eigenvectors * np.sqrt(np.clip(eigenvalues, 0.0, None))
     tangent = result.tip_tangent
     u_common = END_COMMON_PX / s
+    u_shared = END_SHARED_PX / s
     u_frame = END_FRAME_PX / s
-    # The arc length's end term is larger than the tip's along-strip one.
-    u_arc_extra = math.sqrt(max(ARC_END_MODEL_PX**2 - END_FRAME_PX**2, 0.0)) / s
+    # The arc length's end term is larger than the tip's along-strip ones.
+    u_arc_extra = math.sqrt(max(ARC_END_MODEL_PX**2 - END_FRAME_PX**2 - END_SHARED_PX**2, 0.0)) / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
@@ -1463,10 +1582,16 @@ def monte_carlo_uncertainties(
         points[1:] += shift
         common = u_common * rng.standard_normal(2)
         along = math.hypot(result.u_tip_along_mm, u_frame) * rng.standard_normal()
+        shared = u_shared * rng.standard_normal()
         # The fit uses the tip only for its distance along the strip: the common
         # offset moves the fitted end as a whole, after the fit.
-        tip = tip_raw + shift + along * tangent
-        tip0 = reference.tip0_mm + chol0 @ rng.standard_normal(2) + common
+        tip = tip_raw + shift + (along + shared) * tangent
+        tip0 = (
+            reference.tip0_mm
+            + chol0 @ rng.standard_normal(2)
+            + common
+            + shared * reference.tip0_tangent
+        )
         ratio = s / (s + u_s * rng.standard_normal())
         try:
             sample = fit_shape(
@@ -1480,6 +1605,7 @@ def monte_carlo_uncertainties(
             reference.phi0_rad,
             tip_offset=common * ratio,
             length_offset=u_arc_extra * rng.standard_normal() * ratio,
+            theta_offset=END_TANGENT_MODEL_RAD * rng.standard_normal(),
         )
         for name in MONTE_CARLO_QUANTITIES:
             draws[name].append(values[name])

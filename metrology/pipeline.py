@@ -25,6 +25,10 @@ from metrology import __version__
 from metrology.errors import FrameSourceError, MetrologyError, ReferenceFrameError
 from metrology.frames import Frame, FrameSource
 from metrology.full import (
+    ARC_END_MODEL_PX,
+    END_COMMON_PX,
+    END_FRAME_PX,
+    END_SHARED_PX,
     FULL_QUANTITIES,
     MONTE_CARLO_QUANTITIES,
     FullParameters,
@@ -367,8 +371,14 @@ def _add_tip_path(measured: MeasuredFrame, path: TipPath, references: References
     full = measured.full
     if full is None or full.tip_mm is None:
         return
-    length, u_length = path.advance(full.tip_mm, full.tip_cov_mm2, full.tip_draws_mm)
     scale = references.full.scale
+    length, u_length = path.advance(
+        full.tip_mm,
+        full.tip_cov_mm2,
+        full.tip_draws_mm,
+        tangent=full.tip_tangent,
+        u_shared_mm=END_SHARED_PX / scale.scale_px_per_mm,
+    )
     rel = scale.u_scale_px_per_mm / scale.scale_px_per_mm
     measured.row["tip_path_mm"] = length
     measured.row["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))
@@ -688,6 +698,12 @@ def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
         "scale_terms_px_per_mm": dict(scale.budget),
         "clamp_localisation_px": reference.u_clamp_px,
         "calibration_px": reference.u_calibration_px,
+        "end_model_px": {
+            "common_offset": END_COMMON_PX,
+            "shared_along_tangent": END_SHARED_PX,
+            "per_frame_along_tangent": END_FRAME_PX,
+            "arc_length": ARC_END_MODEL_PX,
+        },
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "

@@ -12,6 +12,7 @@ order) into the end tangents and hence into ``theta_tip``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,11 @@ from scipy.interpolate import BSpline, make_lsq_spline
 
 from metrology.errors import MetrologyError
 
-__all__ = ["ShapeFit", "fit_shape"]
+__all__ = ["END_CURVATURE_KNOTS", "ShapeFit", "fit_shape"]
+
+#: Length of the last stretch of the fit, in knot spacings, whose mean curvature
+#: carries the curve on from the last point to the tip.
+END_CURVATURE_KNOTS = 0.25
 
 
 @dataclass(frozen=True)
@@ -144,8 +149,9 @@ def fit_shape(
         towards the tip.
     tip_mm : (2,) ndarray of float, optional
         The tip, found beyond the body's last point. Only its distance along
-        the curve is used: the curve is extended beyond the body along its own
-        extrapolation to that distance, so the tip's across-strip position
+        the end tangent is used: the curve is carried on to that distance as a
+        circular arc with the mean curvature of its last stretch
+        (:data:`END_CURVATURE_KNOTS`), so the tip's across-strip position
         (poorly determined by an end) cannot bend the end tangent. Without it
         the curve ends at the last point.
     knot_spacing_mm : float
@@ -206,22 +212,7 @@ def fit_shape(
 
     velocity = spline.derivative(1)  # built once: each derivative() makes a new spline
     acceleration = spline.derivative(2)
-    t_end = 1.0
-    if tip_mm is not None:
-        # Extend along the spline's own extrapolation to the tip's along-curve distance.
-        end = spline(1.0)
-        direction = velocity(1.0)
-        speed_end = float(np.hypot(*direction))
-        beyond = float(np.dot(np.asarray(tip_mm, float) - end, direction / speed_end))
-        t_end = 1.0 + max(beyond, 0.0) / speed_end
-        for _ in range(3):  # refine: make the extension's arc length match
-            fine = np.linspace(1.0, t_end, 64)
-            arc = np.trapezoid(np.hypot(*velocity(fine).T), fine)
-            if arc <= 0:
-                break
-            t_end = 1.0 + (t_end - 1.0) * max(beyond, 0.0) / arc
-
-    grid = np.linspace(0.0, t_end, n_dense)
+    grid = np.linspace(0.0, 1.0, n_dense)
     r = spline(grid)
     d1 = velocity(grid)
     d2 = acceleration(grid)
@@ -230,6 +221,36 @@ def fit_shape(
     s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(grid))])
     phi = np.unwrap(np.arctan2(d1[:, 0], d1[:, 1]))
     kappa = (d1[:, 1] * d2[:, 0] - d1[:, 0] * d2[:, 1]) / speed**3
+
+    # Beyond the last point, to the tip's distance along the end tangent, the
+    # curve goes on as a circular arc with the mean curvature of its last stretch
+    # (END_CURVATURE_KNOTS of a knot spacing): a cubic's own extrapolation carries
+    # its third derivative, which the points' noise sets, and bent the end tangent
+    # of a tightly curled strip by most of a degree over half a millimetre.
+    beyond = 0.0
+    anchor = n_dense - 1
+    if tip_mm is not None:
+        end_direction = np.array([math.sin(phi[-1]), math.cos(phi[-1])])
+        beyond = max(float(np.dot(np.asarray(tip_mm, float) - r[-1], end_direction)), 0.0)
+    end_stretch = min(END_CURVATURE_KNOTS * knot_spacing_mm, 0.5 * float(s[-1]))
+    anchor = int(np.searchsorted(s, s[-1] - end_stretch, side="right")) - 1
+    anchor = min(max(anchor, 0), n_dense - 2)
+    end_stretch = float(s[-1] - s[anchor])
+    kappa_end = float(phi[-1] - phi[anchor]) / end_stretch
+    if beyond > 0:
+        n_beyond = max(2, math.ceil(n_dense * beyond / float(s[-1])))
+        ds = np.linspace(0.0, beyond, n_beyond + 1)[1:]
+        phi_beyond = phi[-1] + kappa_end * ds
+        if abs(kappa_end) * beyond > 1e-9:
+            x_beyond = r[-1, 0] + (math.cos(phi[-1]) - np.cos(phi_beyond)) / kappa_end
+            y_beyond = r[-1, 1] + (np.sin(phi_beyond) - math.sin(phi[-1])) / kappa_end
+        else:
+            x_beyond = r[-1, 0] + ds * math.sin(phi[-1])
+            y_beyond = r[-1, 1] + ds * math.cos(phi[-1])
+        r = np.concatenate([r, np.column_stack([x_beyond, y_beyond])])
+        s = np.concatenate([s, s[-1] + ds])
+        phi = np.concatenate([phi, phi_beyond])
+        kappa = np.concatenate([kappa, np.full(n_beyond, kappa_end)])
 
     fitted = spline(t)
     residual = points - fitted
@@ -266,15 +287,23 @@ def fit_shape(
     def spread(row: np.ndarray) -> float:
         return float(np.sqrt(max(covar(row, row), 0.0)))
 
-    slope = basis.derivative(1)(np.array([0.0, t_end])) @ hat
-    speed0, speed1 = float(speed[0]), float(speed[-1])
-    u_phi0 = spread(slope[0]) / speed0
-    u_phi1 = spread(slope[1]) / speed1
-    covariance = covar(slope[0], slope[1]) / (speed0 * speed1)
-    u_theta = float(np.sqrt(max(u_phi0**2 + u_phi1**2 - 2.0 * covariance, 0.0)))
-    u_tip_across = spread(basis(np.array([t_end]))[0] @ hat)
+    # Rows mapping the points' across noise to the tangent angle at C, at the last
+    # point, at the start of the end stretch, and at the tip (through the arc).
+    slope = basis.derivative(1)(np.array([0.0, 1.0, grid[anchor]])) @ hat
+    phi_row0 = slope[0] / float(speed[0])
+    phi_row_last = slope[1] / float(speed[n_dense - 1])
+    kappa_row_end = (phi_row_last - slope[2] / float(speed[anchor])) / end_stretch
+    phi_row_tip = phi_row_last + beyond * kappa_row_end
+    u_phi0 = spread(phi_row0)
+    u_theta = spread(phi_row_tip - phi_row0)
+    across_row_tip = basis(np.array([1.0]))[0] @ hat + beyond * phi_row_last
+    u_tip_across = spread(across_row_tip + 0.5 * beyond**2 * kappa_row_end)
     k_max = int(np.argmax(np.abs(kappa)))
-    u_kappa_max = spread(basis.derivative(2)(np.array([grid[k_max]]))[0] @ hat) / speed[k_max] ** 2
+    if k_max < n_dense:
+        kappa_row = basis.derivative(2)(np.array([grid[k_max]]))[0] @ hat / speed[k_max] ** 2
+    else:
+        kappa_row = kappa_row_end
+    u_kappa_max = spread(kappa_row)
     return ShapeFit(
         s_mm=s,
         x_mm=r[:, 0],

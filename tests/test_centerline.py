@@ -16,6 +16,7 @@ import pytest
 from scipy import ndimage
 
 from metrology.centerline import (
+    END_MARGIN_THICKNESSES,
     CenterlineError,
     CenterlinePx,
     extract_centerline,
@@ -314,11 +315,12 @@ def test_rendered_points_lie_on_the_true_centerline(measured: tuple[SceneSpec, l
 
         _, nearest = cKDTree(true_px).query(line.points_px[1:])
         assert np.all(np.diff(nearest) > 0), truth.frame
-        # The body covers the strip up to about two thicknesses from the tip (the
-        # skeleton's forked end is trimmed, the tip is found beyond).
-        thickness = spec.strip_thickness_mm * spec.scale_px_per_mm_sample_plane
+        # The body covers the strip up to END_MARGIN_THICKNESSES of its thickness
+        # from the tip, plus a point spacing (1 px): the skeleton's forked end is
+        # trimmed, and profiles across the tail's quadratic are measured beyond it
+        # (measured 1.0-1.8 px; the trimmed skeleton alone stopped 4-8 px short).
         gap = np.hypot(*(line.tip_px - line.points_px[-1]))
-        assert gap < 3.0 * thickness + 2.0, truth.frame
+        assert gap < END_MARGIN_THICKNESSES * line.thickness_px + 1.5, truth.frame
         assert 0.0 < line.u_across_px < 0.06
 
 

@@ -222,6 +222,49 @@ def test_tip_extends_an_arc_to_the_tip(
     assert math.hypot(fit.x_mm[-1] - tip[0], fit.y_mm[-1] - tip[1]) < sagitta + 0.01
 
 
+@pytest.mark.parametrize("radius_mm", [8.0, -15.0, 40.0])
+def test_the_end_is_carried_on_along_the_end_curvature(radius_mm: float) -> None:
+    length = 45.0
+    theta = length / radius_mm
+    points, _ = arc(length, theta)
+    s = np.linspace(0.0, length, points.shape[0])
+    body = points[s <= length - 0.5 + 1e-9]
+    fit = fit_shape(body, tip_mm=points[-1], knot_spacing_mm=5.0)
+    whole = fit_shape(points, knot_spacing_mm=5.0)
+    # Beyond the last point the curve is a circle of the end stretch's mean
+    # curvature: on a circular arc, the arc itself, to the spline's own curvature
+    # error on exact points (0.6 % at R = 8 mm with 5 mm knots). So the end tangent is
+    # that of a fit to the points all the way to the tip, within that error over the
+    # 0.5 mm (0.02 degrees at R = 8), and the end lands on the tip.
+    assert fit.kappa_per_mm[-1] == pytest.approx(1.0 / radius_mm, rel=0.01)
+    assert fit.theta_tip_rad == pytest.approx(whole.theta_tip_rad, abs=math.radians(0.03))
+    assert math.hypot(fit.x_mm[-1] - points[-1, 0], fit.y_mm[-1] - points[-1, 1]) < 1e-3
+
+
+@pytest.mark.parametrize("theta_deg", [120.0, 270.0])
+def test_uncertainty_agrees_with_monte_carlo_when_carried_to_the_tip(
+    theta_deg: float, rng: np.random.Generator
+) -> None:
+    length, extension, draws = 45.0, 0.5, 200
+    truth, normals = arc(length, math.radians(theta_deg))
+    s = np.linspace(0.0, length, truth.shape[0])
+    thetas, u_theta, across, u_across = [], [], [], []
+    for _ in range(draws):
+        points, _ = arc(length, math.radians(theta_deg), rng=rng)
+        body = points[s <= length - extension + 1e-9]
+        fit = fit_shape(body, tip_mm=truth[-1], knot_spacing_mm=5.0)
+        thetas.append(fit.theta_tip_rad)
+        u_theta.append(fit.u_theta_tip_rad)
+        end = np.array([fit.x_mm[-1], fit.y_mm[-1]]) - truth[-1]
+        across.append(float(end @ normals[-1]))
+        u_across.append(fit.u_tip_across_mm)
+    # The end tangent carried over the 0.5 mm also carries the end stretch's
+    # curvature error; the propagated u includes it (20%: a 4-sigma bound, as in
+    # test_uncertainty_agrees_with_monte_carlo).
+    for spread, reported in ((thetas, u_theta), (across, u_across)):
+        assert np.std(spread, ddof=1) / np.mean(reported) == pytest.approx(1.0, abs=0.2)
+
+
 def test_tip_across_position_is_not_used(rng: np.random.Generator) -> None:
     points, _ = arc(30.0, math.radians(60.0), rng=rng)
     body, tip = points[:-10], points[-1]
