@@ -29,6 +29,7 @@ from metrology.full import (
     END_COMMON_PX,
     END_FRAME_PX,
     END_SHARED_PX,
+    END_TANGENT_MODEL_RAD,
     FULL_QUANTITIES,
     MONTE_CARLO_QUANTITIES,
     FullParameters,
@@ -705,10 +706,14 @@ def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
             "arc_length": ARC_END_MODEL_PX,
         },
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
+        "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "
-            "an end-model term) and across-strip fit uncertainty; theta_tip: the fit's "
-            "end tangents from the points' scatter; lengths also carry the scale term "
+            "the end model's per-frame part) and across-strip fit uncertainty; the end "
+            "model's shared offset moves every frame's tip along its own tangent alike "
+            "(in displacements it is b (t - t(0)), along the tip path it adds up over the "
+            "trajectory's turns); theta_tip: the fit's end tangents from the points' "
+            "scatter plus the end-tangent model term; lengths also carry the scale term "
             "q u(s) / s"
         ),
     }
