@@ -37,12 +37,7 @@ import sys
 
 import numpy as np
 
-from metrology.full import (
-    END_TANGENT_MODEL_RAD,
-    FullParameters,
-    full_reference,
-    measure_full_frame,
-)
+from metrology.full import FullParameters, full_reference, measure_full_frame
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
 
@@ -166,15 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     theta_e = np.radians(np.concatenate([errors[frame, "theta_tip_deg"] for frame in frames]))
     theta_u = np.radians(np.concatenate([reported[frame, "theta_tip_deg"] for frame in frames]))
     print_end_model(frames, theta, tip_px, arc_px, float(np.mean(axis)))
-    # What theta_tip's u lacks: the spline's end tangents amplify the points'
-    # small shape-dependent biases, which the residual scatter does not show.
-    # (The reported u already carries the term: take it out to measure it.)
-    fit_u2 = np.clip(theta_u**2 - END_TANGENT_MODEL_RAD**2, 0.0, None)
-    tangent_model = math.sqrt(max(float(np.mean(theta_e**2) - np.mean(fit_u2)), 0.0))
+    # What theta_tip's u lacks, if anything: the spline's end tangents amplify the
+    # points' small shape-dependent biases, which the residual scatter may not show.
+    missing = math.sqrt(max(float(np.mean(theta_e**2) - np.mean(theta_u**2)), 0.0))
     print(
-        f"  theta_tip beyond the fit's own u (END_TANGENT_MODEL_RAD): rms error "
-        f"{np.sqrt(np.mean(theta_e**2)):.2e} rad, rms u of the fit "
-        f"{np.sqrt(np.mean(fit_u2)):.2e}, missing {tangent_model:.2e} rad"
+        f"  theta_tip beyond its reported u: rms error {np.sqrt(np.mean(theta_e**2)):.2e} rad, "
+        f"rms u {np.sqrt(np.mean(theta_u**2)):.2e}, missing {missing:.2e} rad"
     )
     return 0
 

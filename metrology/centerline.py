@@ -14,10 +14,12 @@ Steps (all in image pixels):
 4. Ends: the skeleton stops about half a thickness short of each end. The
    centerline starts at C (on the top image edge where the strip enters) and
    is extended along its end tangent to where the strip's integrated darkness
-   falls to half its value on the body: for a blurred square end, that is the
-   true end. The body's points are then measured on beyond the trimmed
-   skeleton, across the tail's quadratic, to :data:`END_MARGIN_THICKNESSES` of
-   a thickness before the tip, so that the end tangent is measured rather than
+   (each profile across the march read against its own background, the median
+   of its outer samples, so that uneven light does not move the end) falls to
+   half its value on the body: for a blurred square end, that is the true end.
+   The body's points are then measured on beyond the trimmed skeleton, across
+   the tail's quadratic, to :data:`END_MARGIN_THICKNESSES` of a thickness
+   before the tip, so that the end tangent is measured rather than
    extrapolated.
 
 The result carries the localisation uncertainty of the tip along the strip
@@ -372,18 +374,6 @@ def _row_medians(values: np.ndarray, columns: slice | np.ndarray) -> np.ndarray:
     return (part[:, half - 1] + part[:, half]) / 2
 
 
-def _darkness_profiles(
-    grey: np.ndarray,
-    points: np.ndarray,
-    normals: np.ndarray,
-    offsets: np.ndarray,
-    background: float,
-) -> np.ndarray:
-    u = points[:, 0, None] + offsets[None, :] * normals[:, 0, None]
-    v = points[:, 1, None] + offsets[None, :] * normals[:, 1, None]
-    return np.clip(background - _sample(grey, u, v), 0.0, None)
-
-
 def _profile_centres(
     profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -571,7 +561,7 @@ def extract_centerline(
     smooth = _smooth(points, window)
     across = float(np.sqrt(np.mean(np.sum((points - smooth) ** 2, axis=1))))
 
-    tip, u_tip = _find_tip(sampled, points, offsets, background, thickness, blur_sigma_px)
+    tip, u_tip = _find_tip(sampled, points, offsets, thickness, blur_sigma_px)
     points = _extend_to_tip(sampled, points, tip, offsets, thickness, blur_sigma_px, spacing_px)
     clamp = np.asarray(clamp_px, dtype=float)
     # Join C to the body: drop body points above the top edge side of C.
@@ -682,36 +672,28 @@ def _find_tip(
     grey: np.ndarray,
     points: np.ndarray,
     offsets: np.ndarray,
-    background: float,
     thickness: float,
     blur_sigma_px: float,
 ) -> tuple[np.ndarray, float]:
-    """March past the body's last point to the half-darkness end; return it and its u."""
-    span = int(max(3.0 * thickness, 6.0))
-    direction = _end_direction(points, span=span)
-    normal = np.array([-direction[1], direction[0]])
-    tail = points[-min(span, points.shape[0]) :]
-    # Fit a quadratic to the tail so the extension follows a bending end.
-    anchor = tail[-1]
+    """March past the body's last point to the half-darkness end; return it and its u.
+
+    Each profile across the march takes its own background, the median of its
+    outer samples: a single level for the whole strip would read an illumination
+    gradient or a shadow at the end as darkness (or its lack), and move the end.
+    """
+    curve = _tail_curve(points, thickness)
     steps = np.arange(-2.0, thickness + 6.0 * blur_sigma_px + 4.0, 0.25)
-    along = (tail - anchor) @ direction
-    across = (tail - anchor) @ normal
-    if tail.shape[0] >= 5:
-        coefficients = np.polyfit(along, across, 2)
-        offset_across = np.polyval(coefficients, steps)
-    else:
-        offset_across = np.zeros_like(steps)
-    centres = anchor + steps[:, None] * direction + offset_across[:, None] * normal
-    darkness = (
-        _darkness_profiles(
-            grey, centres, np.tile(normal, (steps.size, 1)), offsets, background
-        ).sum(axis=1)
-        * 0.25
-    )
+    centres = curve.at(steps)
+    u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
+    v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
+    samples = _sample(grey, u, v)
+    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    background = np.median(samples[:, outer], axis=1)
+    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
     body = darkness[steps <= 0.0]
     plateau = float(np.median(body)) if body.size else float(darkness.max())
     if plateau <= 0:
-        return anchor.copy(), float(thickness)
+        return curve.anchor.copy(), float(thickness)
     half = 0.5 * plateau
     below = np.flatnonzero((darkness < half) & (steps > 0))
     if below.size == 0:
@@ -720,11 +702,7 @@ def _find_tip(
     d0, d1 = darkness[k - 1], darkness[k]
     fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
     step_end = steps[k - 1] + fraction * (steps[k] - steps[k - 1])
-    tip = (
-        anchor + step_end * direction + np.polyval(coefficients, step_end) * normal
-        if tail.shape[0] >= 5
-        else anchor + step_end * direction
-    )
+    tip = curve.at(np.array([step_end]))[0]
     # Uncertainty along: noise of the integrated darkness over the slope at the crossing.
     slope = abs(d0 - d1) / (steps[k] - steps[k - 1])
     noise = float(np.std(np.diff(body)) / np.sqrt(2.0)) if body.size > 2 else 0.0

@@ -617,25 +617,30 @@ def _refine_clamp(
 #: shorter: END_SHARED_PX. It does not cancel: in a displacement it is
 #: ``b (t - t(0))``, and along the tip path it adds up over every turn of the
 #: trajectory. The rest varies with the strip's shape, along the tip tangent:
-#: END_FRAME_PX. Together they are about a tenth of a pixel.
-END_COMMON_PX = 0.04
+#: END_FRAME_PX. Each is the larger of the error budget's two figures, for a strip
+#: clamped vertical (all 30 bent frames of the sweep) and over clamp angles from -6
+#: to 6 degrees (16 of them): common offset 0.012 and 0.009 px; shared offset 0.036
+#: and 0.039 px RMS, +0.034 and +0.037 on average; per-frame part 0.032 and 0.021
+#: px RMS.
+END_COMMON_PX = 0.012
 END_SHARED_PX = 0.04
-END_FRAME_PX = 0.043
+END_FRAME_PX = 0.033
 END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
-#: The arc length's end-model term, px: the along-strip error of the tip, plus the
-#: fit's shortening of tightly curled strips (measured from +0.06 px straight to
-#: -0.17 px at 300 degrees against rendered truth).
-ARC_END_MODEL_PX = 0.1
+#: The arc length's end-model term, px: the along-strip error of the tip (its
+#: shared and per-frame end terms, 0.052 px together) and the fit's shortening of
+#: tightly curled strips. The arc length's bias measured 0.039 px RMS clamped
+#: vertical (-0.05 to +0.10 px), 0.030 over clamp angles.
+ARC_END_MODEL_PX = 0.05
 
 
 #: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
 #: centerline points' small shape-dependent biases (hundredths of a pixel), which
 #: the residual scatter behind the fit's own u does not show. Against rendered truth
-#: (``benchmarks.error_budget``, the "missing" figure) the reported u alone covers
-#: the error of a strip clamped 3 or 6 degrees off vertical; clamped vertical, the
-#: pixel grid's phase drifts slowly along the root and 1.7e-3 rad is missing.
-END_TANGENT_MODEL_RAD = 1.7e-3
+#: (``benchmarks.error_budget``, the "missing" figure) the fit's own u covers the
+#: error of a strip clamped 3 or 6 degrees off vertical; clamped vertical, where the
+#: pixel grid's phase drifts slowly along the root, 1.2e-3 rad is missing.
+END_TANGENT_MODEL_RAD = 1.2e-3
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -1176,6 +1181,7 @@ def measure_full_frame(
         shape = fit_shape(body, tip_mm=tip_raw_mm, knot_spacing_mm=_knot_spacing_mm(parameters, s))
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
+    calibration = _calibration_spread(reference, centerline, s)
     u_theta = math.hypot(shape.u_theta_tip_rad, END_TANGENT_MODEL_RAD)
     u_kappa_max = shape.u_max_curvature_per_mm
 
@@ -1200,7 +1206,6 @@ def measure_full_frame(
         + u_shared**2 * np.outer(tangent, tangent)
         + (reference.u_clamp_px / s) ** 2 * np.eye(2)
     )
-    calibration = _calibration_spread(reference, centerline, s)
     if calibration is not None:
         tip_cov_total = tip_cov_total + calibration["tip_cov"]
     rel_s = scale.u_scale_px_per_mm / s

@@ -705,8 +705,8 @@ def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
             "per_frame_along_tangent": END_FRAME_PX,
             "arc_length": ARC_END_MODEL_PX,
         },
-        "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
+        "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "
             "the end model's per-frame part) and across-strip fit uncertainty; the end "

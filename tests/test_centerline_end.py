@@ -1,0 +1,78 @@
+"""The strip's end: the tip under uneven light, and body points that reach it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from metrology.centerline import END_MARGIN_THICKNESSES, extract_centerline
+
+BACKGROUND, STRIP = 220.0, 55.0
+
+
+def _strip_image(
+    *, length_px: float, width_px: float, phi_deg: float, light_slope: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A straight blurred strip hanging from (40.3, -0.5) under light that dims along it.
+
+    Returns the grey image, the clamp, the unit direction and the true tip. The light
+    falls by ``light_slope`` of its level per pixel along the strip (a lamp above the
+    clamp), multiplying paper and strip alike, as a real illumination gradient does.
+    """
+    height, width = 90, 90
+    clamp = np.array([40.3, -0.5])
+    phi = math.radians(phi_deg)
+    direction = np.array([math.sin(phi), math.cos(phi)])
+    sub = (np.arange(8) + 0.5) / 8 - 0.5
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    du = u[:, :, None, None] + sub[None, None, None, :] - clamp[0]
+    dv = v[:, :, None, None] + sub[None, None, :, None] - clamp[1]
+    along = du * direction[0] + dv * direction[1]
+    across = du * direction[1] - dv * direction[0]
+    inside = (along >= -10.0) & (along <= length_px) & (np.abs(across) <= 0.5 * width_px)
+    coverage = inside.mean(axis=(2, 3))
+    grey = BACKGROUND - (BACKGROUND - STRIP) * coverage
+    grey = ndimage.gaussian_filter(grey, 1.0, mode="nearest")
+    light = 1.0 - light_slope * ((u - clamp[0]) * direction[0] + (v - clamp[1]) * direction[1])
+    return grey * light, clamp, direction, clamp + length_px * direction
+
+
+def _mask(grey: np.ndarray) -> np.ndarray:
+    return grey < 0.5 * (BACKGROUND + STRIP) * 0.9
+
+
+@pytest.mark.parametrize("light_slope", [0.0, 0.002, 0.004])
+@pytest.mark.parametrize("phi_deg", [0.0, 20.0])
+def test_tip_is_the_true_end_under_light_that_dims_towards_it(light_slope, phi_deg):
+    # Light dimming by 0.4 % a pixel leaves the paper beyond the tip 10 % darker than
+    # along the strip's middle: read against one level for the whole strip, that
+    # paper looks dark and the end moves out (0.4 px here); each profile's own
+    # background leaves it where it is.
+    grey, clamp, direction, tip = _strip_image(
+        length_px=55.0, width_px=4.0, phi_deg=phi_deg, light_slope=light_slope
+    )
+    line = extract_centerline(grey, _mask(grey), clamp_px=tuple(clamp), blur_sigma_px=1.0)
+    error = line.tip_px - tip
+    assert abs(error @ direction) < 0.05
+
+
+@pytest.mark.parametrize("phi_deg", [0.0, 11.0, 35.0])
+def test_body_points_reach_the_end_and_stay_on_the_centerline(phi_deg):
+    # Without the points beyond the trimmed skeleton, the body stops 4 to 8 px short
+    # of the end and the shape's end tangent is extrapolated over that gap.
+    grey, clamp, direction, tip = _strip_image(
+        length_px=55.0, width_px=4.0, phi_deg=phi_deg, light_slope=0.0
+    )
+    line = extract_centerline(grey, _mask(grey), clamp_px=tuple(clamp), blur_sigma_px=1.0)
+    body = line.points_px[1:]
+    gap = (tip - body[-1]) @ direction
+    # Points every pixel up to the margin before the end.
+    margin = END_MARGIN_THICKNESSES * line.thickness_px
+    assert margin - 0.05 < gap <= margin + 1.05
+    normal = np.array([direction[1], -direction[0]])
+    # The same few hundredths across as the rest of the body (test_centerline).
+    assert np.max(np.abs((body - clamp) @ normal)) < 0.06
+    assert np.all(np.diff((body - clamp) @ direction) > 0.5)
