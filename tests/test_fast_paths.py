@@ -6,23 +6,32 @@ plain version (in ``fast_path_references``) or is compared here with the library
 replaces; Hypothesis draws the inputs (images, masks, profiles, coordinates), and
 every comparison is exact (``np.array_equal``), not to a tolerance: the
 measurements must not move.
+
+The shape fit is the exception: its fast path solves the same least-squares problem
+by another factorisation and evaluates the spline in another order, so it agrees
+with its reference to rounding, not bit for bit (1e-9 mm, 1e-9 rad, and 1e-9
+relative for the uncertainties; measured about 1e-11).
 """
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import cv2
 import fast_path_references as reference
 import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from scipy.interpolate import BSpline
 from scipy.sparse import csgraph
 
 from metrology import centerline as cl
-from metrology import full
+from metrology import full, shape
 from metrology import segmentation as seg
+from metrology.errors import MetrologyError
 
 SEEDS = st.integers(0, 2**32 - 1)
 
@@ -398,3 +407,253 @@ def test_the_circles_disc_in_a_window_is_the_whole_frames_cut_to_it(seed):
         full._circle_disc_in(window, (height, width), circle, full.CIRCLE_MARGIN_PX),
         whole[window.slices],
     )
+
+
+# --- the shape fit --------------------------------------------------------------------
+
+
+def bent_strip(
+    rng: np.random.Generator,
+    length_mm: float,
+    theta_rad: float,
+    *,
+    wiggle_rad: float = 0.0,
+    phi0_rad: float = 0.0,
+    spacing_mm: float = 0.08,
+    sigma_mm: float = 0.0012,
+    correlated_points: int = 1,
+) -> np.ndarray:
+    """Points of a strip from the origin turning by ``theta`` (plus a half sine of
+    ``wiggle``, so its curvature varies), moved across itself by noise correlated
+    over ``correlated_points`` neighbours; the clamp point stays at the origin."""
+    n = round(length_mm / spacing_mm) + 1
+    u = np.linspace(0.0, 1.0, 20 * (n - 1) + 1)
+    phi = phi0_rad + theta_rad * u + wiggle_rad * np.sin(np.pi * u)
+    step = np.diff(u) * length_mm
+    xy = np.column_stack([np.sin(phi), np.cos(phi)])
+    curve = np.vstack([[0.0, 0.0], np.cumsum(0.5 * (xy[1:] + xy[:-1]) * step[:, None], 0)])
+    points, phi = curve[::20], phi[::20]
+    white = rng.normal(0.0, 1.0, n + correlated_points - 1)
+    offsets = np.convolve(white, np.ones(correlated_points), mode="valid")
+    offsets *= sigma_mm / offsets.std()
+    offsets[0] = 0.0
+    return points + offsets[:, None] * np.column_stack([np.cos(phi), -np.sin(phi)])
+
+
+def assert_same_fit(got: shape.ShapeFit, expected: shape.ShapeFit) -> None:
+    """Equal to rounding: positions and lengths 1e-9 mm, angles 1e-9 rad, curvatures
+    1e-9 /mm, the noise and the uncertainties 1e-9 relative."""
+    for name in ("s_mm", "x_mm", "y_mm", "phi_rad", "kappa_per_mm"):
+        got_values, expected_values = getattr(got, name), getattr(expected, name)
+        assert got_values.shape == expected_values.shape, name
+        np.testing.assert_allclose(got_values, expected_values, rtol=0, atol=1e-9, err_msg=name)
+    for name in ("length_mm", "theta_tip_rad", "max_curvature_per_mm"):
+        assert abs(getattr(got, name) - getattr(expected, name)) <= 1e-9, name
+    for name in (
+        "u_theta_tip_rad",
+        "u_phi0_rad",
+        "u_tip_across_mm",
+        "u_max_curvature_per_mm",
+        "residual_rms_mm",
+        "noise_sigma_mm",
+    ):
+        assert math.isclose(getattr(got, name), getattr(expected, name), rel_tol=1e-9), name
+    assert got.n_points == expected.n_points
+    assert len(got.noise_correlation) == len(expected.noise_correlation)
+    np.testing.assert_allclose(got.noise_correlation, expected.noise_correlation, atol=1e-9)
+
+
+@given(
+    seed=SEEDS,
+    length_mm=st.floats(8.0, 60.0),
+    bend=st.floats(-1.0, 1.0),
+    wiggle_rad=st.floats(-0.6, 0.6),
+    phi0_rad=st.floats(-math.pi, math.pi),
+    spacing_mm=st.sampled_from([0.05, 0.08, 0.12, 0.3]),
+    sigma_mm=st.floats(1e-4, 5e-3),
+    correlated_points=st.integers(1, 6),
+    knot_spacing_mm=st.sampled_from([2.0, 4.0, 5.0, 8.0, 15.0]),
+    extension_mm=st.one_of(st.none(), st.floats(0.0, 1.0)),
+)
+@settings(max_examples=120, deadline=None)
+def test_shape_fit_equals_the_reference(
+    seed,
+    length_mm,
+    bend,
+    wiggle_rad,
+    phi0_rad,
+    spacing_mm,
+    sigma_mm,
+    correlated_points,
+    knot_spacing_mm,
+    extension_mm,
+):
+    # Bends up to 300 degrees, the radius 2.5 mm or more.
+    theta = bend * min(math.radians(300.0), length_mm / 2.5)
+    rng = np.random.default_rng(seed)
+    points = bent_strip(
+        rng,
+        length_mm,
+        theta,
+        wiggle_rad=wiggle_rad,
+        phi0_rad=phi0_rad,
+        spacing_mm=spacing_mm,
+        sigma_mm=sigma_mm,
+        correlated_points=correlated_points,
+    )
+    arguments = {"knot_spacing_mm": knot_spacing_mm}
+    if extension_mm is not None:
+        # The body stops short of the tip, which is found a little across the strip.
+        n_short = int(extension_mm / spacing_mm) + 1
+        arguments["tip_mm"] = points[-1] + rng.normal(0.0, 0.05, 2)
+        points = points[:-n_short]
+    try:
+        expected = reference.fit_shape_reference(points, **arguments)
+    except MetrologyError as error:
+        with pytest.raises(MetrologyError) as raised:
+            shape.fit_shape(points, **arguments)
+        assert str(raised.value) == str(error)
+        return
+    assert_same_fit(shape.fit_shape(points, **arguments), expected)
+
+
+def _noisy_arc(seed: int, length_mm: float = 30.0, theta_deg: float = 100.0) -> np.ndarray:
+    return bent_strip(np.random.default_rng(seed), length_mm, math.radians(theta_deg))
+
+
+@pytest.mark.parametrize(
+    ("points", "arguments"),
+    [
+        (_noisy_arc(1)[::60][:5], {}),
+        (_noisy_arc(2)[::60][:5], {"tip_mm": _noisy_arc(2)[300]}),
+        (_noisy_arc(3)[::45][:8], {"knot_spacing_mm": 1.0}),
+        (np.insert(_noisy_arc(4), [10, 50, 51], _noisy_arc(4)[[10, 50, 51]], axis=0), {}),
+        (np.repeat(_noisy_arc(5), 2, axis=0), {"knot_spacing_mm": 5.0}),
+        (_noisy_arc(6), {"knot_spacing_mm": 1000.0}),
+        (_noisy_arc(7), {"knot_spacing_mm": 0.05}),
+        (_noisy_arc(8), {"n_dense": 2}),
+        (_noisy_arc(9), {"n_dense": 7, "tip_mm": _noisy_arc(9)[-1] + 0.4}),
+        (_noisy_arc(10), {"sigma_mm": 0.01}),
+        (_noisy_arc(11)[:-10], {"tip_mm": _noisy_arc(11)[-30]}),
+        (_noisy_arc(12)[:-10], {"tip_mm": list(_noisy_arc(12)[-1])}),
+        (_noisy_arc(13), {"clamp_weight": 1.0, "max_turn_per_knot_rad": 0.1}),
+        (_noisy_arc(14, 45.0, 400.0), {"knot_spacing_mm": 5.0}),
+        (_noisy_arc(15, 12.0, -300.0), {"knot_spacing_mm": 5.0}),
+        (_noisy_arc(16).tolist(), {}),
+    ],
+    ids=[
+        "five points",
+        "five points and a tip",
+        "eight points, dense knots",
+        "repeated points",
+        "every point twice",
+        "one knot interval",
+        "knots capped by the points",
+        "two dense samples",
+        "few dense samples and a tip",
+        "given sigma",
+        "tip behind the last point",
+        "tip as a list",
+        "unit clamp weight, knots by turning",
+        "curl beyond a full turn",
+        "tight curl the other way",
+        "points as a list",
+    ],
+)
+def test_shape_fit_edge_cases_equal_the_reference(points, arguments):
+    expected = reference.fit_shape_reference(points, **arguments)
+    assert_same_fit(shape.fit_shape(points, **arguments), expected)
+
+
+def test_shape_fit_with_the_largest_curvature_beyond_the_points():
+    # With 3 dense samples the carried-on arc's curvature (a difference quotient) can
+    # exceed every sampled one: u_max_curvature then comes from the end stretch.
+    points = bent_strip(np.random.default_rng(17), 50.0, -0.4, sigma_mm=1e-3)
+    arguments = {"tip_mm": points[-1], "knot_spacing_mm": 5.0, "n_dense": 3}
+    got = shape.fit_shape(points[:-10], **arguments)
+    assert int(np.argmax(np.abs(got.kappa_per_mm))) >= 3
+    assert_same_fit(got, reference.fit_shape_reference(points[:-10], **arguments))
+
+
+def test_shape_fit_of_a_noiseless_line_equals_the_reference():
+    # No residual but rounding: sigma, the uncertainties and where |kappa| peaks are
+    # rounding noise in both, so those agree absolutely, not relatively.
+    line = np.column_stack([np.zeros(401), np.linspace(0.0, 40.0, 401)])
+    for arguments in ({}, {"tip_mm": np.array([0.0, 40.3])}):
+        got = shape.fit_shape(line[:-3], **arguments)
+        expected = reference.fit_shape_reference(line[:-3], **arguments)
+        for name in ("s_mm", "x_mm", "y_mm", "phi_rad", "kappa_per_mm"):
+            np.testing.assert_allclose(getattr(got, name), getattr(expected, name), atol=1e-9)
+        assert got.length_mm == pytest.approx(expected.length_mm, abs=1e-9)
+        for name in ("u_theta_tip_rad", "u_phi0_rad", "u_tip_across_mm", "residual_rms_mm"):
+            assert abs(getattr(got, name) - getattr(expected, name)) < 1e-12
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        np.vstack([_noisy_arc(20, 40.0)[:20], _noisy_arc(20, 40.0)[380:]]),
+        np.vstack([_noisy_arc(21, 40.0)[:200], _noisy_arc(21, 40.0)[150:300][::-1]]),
+        np.tile([3.0, 4.0], (8, 1)),
+        np.zeros((4, 2)),
+        np.zeros((10, 3)),
+    ],
+    ids=["a long gap", "doubling back", "zero length", "four points", "three columns"],
+)
+def test_shape_fit_raises_as_the_reference(points):
+    with pytest.raises(MetrologyError) as expected:
+        reference.fit_shape_reference(points)
+    with pytest.raises(MetrologyError) as got:
+        shape.fit_shape(points)
+    assert str(got.value) == str(expected.value)
+
+
+@given(st.floats(1e-3, 1e3), st.integers(1, 3000))
+@settings(max_examples=200, deadline=None)
+def test_linspace_is_numpys(stop, n_intervals):
+    assert np.array_equal(
+        shape._linspace(stop, n_intervals), np.linspace(0, stop, n_intervals + 1)
+    )
+
+
+@given(SEEDS, st.integers(2, 400), st.floats(0.0, 3.0))
+@settings(max_examples=200, deadline=None)
+def test_unwrapping_is_numpys(seed, n, turns):
+    # A tangent angle turning by up to three full turns, wrapped into (-pi, pi].
+    rng = np.random.default_rng(seed)
+    smooth = np.cumsum(rng.uniform(-1.0, 1.0, n)) * (2.0 * np.pi * turns / n)
+    wrapped = np.angle(np.exp(1j * smooth))
+    expected = np.unwrap(wrapped)
+    np.testing.assert_allclose(shape._unwrap_in_place(wrapped.copy()), expected, atol=1e-12)
+    np.testing.assert_allclose(shape._turning(wrapped), np.abs(np.diff(expected)), atol=1e-12)
+
+
+@given(SEEDS, st.integers(1, 30))
+@settings(max_examples=150, deadline=None)
+def test_piecewise_basis_is_scipys(seed, n_intervals):
+    # Uneven knots (as the second pass places them) and the basis, its first and
+    # second derivative anywhere in [0, 1], the ends included.
+    rng = np.random.default_rng(seed)
+    interior = np.sort(rng.uniform(0.0, 1.0, n_intervals - 1))
+    if np.any(np.diff(np.concatenate([[0.0], interior, [1.0]])) < 1e-3):
+        return
+    knots = shape._clamped(interior)
+    basis = shape._piecewise_basis(knots)
+    x = np.concatenate([[0.0], np.sort(rng.uniform(0.0, 1.0, 50)), interior, [1.0]])
+    x.sort()
+    interval, offset = shape._locate(basis, x)
+    local = shape._horner(np.take(basis.powers, interval, axis=2), offset)
+    design = shape._scatter(interval, local, basis.size)
+    splines = BSpline(knots, np.eye(basis.size), 3)
+    np.testing.assert_allclose(design, splines(x), atol=1e-12)
+    np.testing.assert_allclose(design, BSpline.design_matrix(x, knots, 3).toarray(), atol=1e-12)
+    for order in (1, 2):
+        derivative = splines.derivative(order)(x)
+        rows = [
+            shape._basis_row(basis, int(j), float(h), order)
+            for j, h in zip(interval, offset, strict=True)
+        ]
+        # The derivatives scale as the knot spacing's inverse powers, and lose digits
+        # on intervals much shorter than their neighbours (1e-11 at a width of 1e-3).
+        scale = float(np.max(np.abs(derivative)))
+        np.testing.assert_allclose(rows, derivative, atol=1e-10 * scale)
