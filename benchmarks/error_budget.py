@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     errors = {(f, q): [] for f in frames for q in QUANTITIES}
     reported = {(f, q): [] for f in frames for q in QUANTITIES}
     axis, u_axis, clamp, u_clamp, theta = [], [], [], [], {}
+    components: dict[int, tuple[float, float]] = {}
     tip_px: dict[int, list[np.ndarray]] = {f: [] for f in frames}
     arc_px: dict[int, list[float]] = {f: [] for f in frames}
     for seed in range(1, args.seeds + 1):
@@ -107,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             image, truth = render_frame(spec, frame, background=background)
             result = measure_full_frame(image, reference, parameters=parameters)
             theta[frame] = truth.theta_tip_deg
+            components[frame] = (truth.deflection_mm, truth.axial_mm)
             # In the strip's own frame (the clamp turned back to vertical), where the
             # true tip tangent is theta_tip.
             tip_px[frame].append(
@@ -161,6 +163,19 @@ def main(argv: list[str] | None = None) -> int:
     theta_e = np.radians(np.concatenate([errors[frame, "theta_tip_deg"] for frame in frames]))
     theta_u = np.radians(np.concatenate([reported[frame, "theta_tip_deg"] for frame in frames]))
     print_end_model(frames, theta, tip_px, arc_px, float(np.mean(axis)))
+    # An axis error delta turns the components: axial by +delta x deflection and the
+    # deflection by -delta x axial. Their mean errors over seeds say how large the
+    # axis error is that the components see (AXIS_MODEL_RAD).
+    deflection = np.array([components[f][0] for f in frames])
+    axial = np.array([components[f][1] for f in frames])
+    axial_bias = np.array([np.mean(errors[f, "axial_mm"]) for f in frames])
+    deflection_bias = np.array([np.mean(errors[f, "deflection_mm"]) for f in frames])
+    seen_in_axial = float(axial_bias @ deflection / (deflection @ deflection))
+    seen_in_deflection = float(-(deflection_bias @ axial) / (axial @ axial))
+    print(
+        f"  axis error the components see (AXIS_MODEL_RAD): {seen_in_axial:+.2e} rad from "
+        f"the axial errors, {seen_in_deflection:+.2e} rad from the deflection's"
+    )
     # What theta_tip's u lacks, if anything: the spline's end tangents amplify the
     # points' small shape-dependent biases, which the residual scatter may not show.
     missing = math.sqrt(max(float(np.mean(theta_e**2) - np.mean(theta_u**2)), 0.0))

@@ -661,11 +661,14 @@ AXIS_STRETCH_TURN_RAD = math.radians(1.0)
 #: spline's own tangent at C is as good.
 AXIS_MIN_STRETCH_KNOTS = 2.0
 
-#: The axis's model term, rad: how far the sub-pixel centerline of a straight
-#: strip tilts as its edges drift across the pixel grid and the lens bends it (a
-#: bias the same for a whole series), measured against rendered truth by
-#: ``benchmarks.error_budget``: 2.1e-4 rad, against a scatter of 1e-5 over seeds.
-AXIS_MODEL_RAD = 2.0e-4
+#: The axis's model term, rad: how far the axis is off for the components it
+#: splits the displacement into (a bias the same for a whole series). Against
+#: rendered truth (``benchmarks.error_budget``) the parabola's tangent of a strip
+#: clamped vertical is off the true vertical by 2.1e-4 rad in every seed (scatter
+#: 1e-5), but the components see less: fitted as an axis turn, the axial and
+#: deflection errors give -1.7e-5 and +1.2e-4 rad clamped vertical, -1.2e-4 and
+#: -1.2e-5 over clamp angles of -6 to 6 degrees. The largest is taken.
+AXIS_MODEL_RAD = 1.2e-4
 
 
 @dataclass(frozen=True)

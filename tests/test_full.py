@@ -95,11 +95,11 @@ FULL_LABELS = [
 #: (2.6-2.8; the same over 12 series, ``ipmc validate --series 12``).
 HONEST_LABELS = ["tip x (mm)", "theta_tip (deg)", "mean curvature (1/mm)"]
 
-#: Median U / median |error| the others stay under. Over these 8 series: the chord
-#: angle 3.5, the displacement 3.6, the deflection 3.6, tip y 3.7, the arc length
-#: 3.9, the tip path 3.9, and the axial component 6.1, whose U is mostly the
+#: Median U / median |error| the others stay under. Over these 8 series: the
+#: deflection 3.0, the chord angle 3.5, the displacement 3.6, tip y 3.7, the arc
+#: length 3.9, the tip path 3.9, and the axial component 5.4, whose U is mostly the
 #: reference axis's model term (AXIS_MODEL_RAD times the deflection) while its
-#: errors do not show that bias.
+#: errors do not show an axis error.
 RATIO_GUARD = 6.5
 
 
