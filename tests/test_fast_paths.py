@@ -293,6 +293,23 @@ def test_integer_comparison_with_the_threshold(seed, threshold):
     assert np.array_equal(full._below(grey, threshold), grey < threshold)
 
 
+def _random_circle(rng: np.random.Generator, height: int, width: int) -> SimpleNamespace:
+    """A circle detection's ellipse, anywhere in or near a height x width frame."""
+    return SimpleNamespace(
+        centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
+        semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
+        angle_deg=float(rng.uniform(-90, 90)),
+    )
+
+
+def _random_window(rng: np.random.Generator, height: int, width: int) -> full.Window:
+    """A non-empty window inside a height x width frame."""
+    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
+    return full.Window(
+        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
+    )
+
+
 @given(SEEDS, st.booleans(), st.booleans())
 @settings(max_examples=150, deadline=None)
 @example(seed=631183, with_circle=True, as_float=False)  # a disc clipped at the window
@@ -305,15 +322,8 @@ def test_dark_in_a_window_is_the_frames_dark_mask_cut_to_it(seed, with_circle, a
     threshold = float(rng.choice([rng.uniform(30, 200), float(rng.integers(30, 200))]))
     circle = None
     if with_circle:
-        circle = SimpleNamespace(
-            centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
-            semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
-            angle_deg=float(rng.uniform(-90, 90)),
-        )
-    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
-    window = full.Window(
-        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
-    )
+        circle = _random_circle(rng, height, width)
+    window = _random_window(rng, height, width)
     expected = full._dark_mask(grey, threshold, circle)[window.slices]
     assert np.array_equal(full._dark_in_window(grey, threshold, circle, window), expected)
 
@@ -370,16 +380,9 @@ def test_csv_columns_format_as_cells(values):
 def test_touching_the_circle_in_a_window_is_as_in_the_whole_frame(seed):
     rng = np.random.default_rng(seed)
     height, width = int(rng.integers(20, 90)), int(rng.integers(20, 90))
-    circle = SimpleNamespace(
-        centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
-        semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
-        angle_deg=float(rng.uniform(-90, 90)),
-    )
+    circle = _random_circle(rng, height, width)
     mask = rng.random((height, width)) < 0.01
-    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
-    window = full.Window(
-        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
-    )
+    window = _random_window(rng, height, width)
     inside = np.zeros_like(mask)
     inside[window.slices] = mask[window.slices]
     assert full._touches_circle(
@@ -393,15 +396,8 @@ def test_the_circles_disc_in_a_window_is_the_whole_frames_cut_to_it(seed):
     # Drawn in the window alone, 2 % of such cases filled an edge pixel differently.
     rng = np.random.default_rng(seed)
     height, width = int(rng.integers(20, 90)), int(rng.integers(20, 90))
-    circle = SimpleNamespace(
-        centre_px=(float(rng.uniform(-20, width + 20)), float(rng.uniform(-20, height + 20))),
-        semi_axes_px=(float(rng.uniform(3, 25)), float(rng.uniform(2, 20))),
-        angle_deg=float(rng.uniform(-90, 90)),
-    )
-    v0, u0 = int(rng.integers(0, height)), int(rng.integers(0, width))
-    window = full.Window(
-        v0, int(rng.integers(v0 + 1, height + 1)), u0, int(rng.integers(u0 + 1, width + 1))
-    )
+    circle = _random_circle(rng, height, width)
+    window = _random_window(rng, height, width)
     whole = full._circle_disc((height, width), circle, full.CIRCLE_MARGIN_PX)
     assert np.array_equal(
         full._circle_disc_in(window, (height, width), circle, full.CIRCLE_MARGIN_PX),
