@@ -52,6 +52,48 @@ class CenterlineError(MetrologyError):
     """The strip mask has no usable centerline (empty, a loop, too short)."""
 
 
+class _BackgroundBand:
+    """What :func:`_background_level` reads (copies of the grey levels and the mask),
+    kept to give the level when it is first asked for: full mode never reads it, and
+    it costs as much as a tenth of a frame's measurement.
+
+    Pickled (or deep-copied), it is the level itself.
+    """
+
+    __slots__ = ("_grey", "_mask", "_thickness_px")
+
+    def __init__(self, grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> None:
+        self._grey = np.array(grey)
+        self._mask = np.array(mask)
+        self._thickness_px = thickness_px
+
+    def __call__(self) -> float:
+        return _background_level(self._grey, self._mask, self._thickness_px)
+
+    def __reduce__(self) -> tuple[type, tuple[float]]:
+        return float, (self(),)
+
+
+class _OnDemand:
+    """A float field of a frozen dataclass that may be given as a
+    :class:`_BackgroundBand`: its value is computed on first access, then kept."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self._name = name
+
+    def __get__(self, instance: object, owner: type | None = None) -> float:
+        if instance is None:
+            raise AttributeError(self._name)  # no default for the dataclass
+        value = instance.__dict__[self._name]
+        if isinstance(value, _BackgroundBand):
+            value = value()
+            instance.__dict__[self._name] = value
+        return value
+
+    def __set__(self, instance: object, value: float | _BackgroundBand) -> None:
+        instance.__dict__[self._name] = value
+
+
 @dataclass(frozen=True)
 class CenterlinePx:
     """A sub-pixel centerline in image pixels, ordered from clamp to tip.
@@ -71,7 +113,8 @@ class CenterlinePx:
         Scatter of the refined points across the strip (RMS distance from a
         smooth curve through them), the localisation noise of one point.
     background_level : float
-        Grey level of the background next to the strip.
+        Grey level of the background next to the strip (computed when first read:
+        :func:`extract_centerline` gives it as the band it is measured in).
     """
 
     points_px: np.ndarray
@@ -79,11 +122,24 @@ class CenterlinePx:
     thickness_px: float
     u_tip_along_px: float
     u_across_px: float
-    background_level: float
+    background_level: float = _OnDemand()
 
     def polyline_px(self) -> np.ndarray:
         """All points from C to T, ``(N + 1, 2)``."""
         return np.vstack([self.points_px, self.tip_px[None, :]])
+
+    def shifted(self, offset: np.ndarray) -> CenterlinePx:
+        """The centerline moved by ``offset`` (``(u, v)`` px), a background level not
+        read yet left to be computed when it is (:func:`dataclasses.replace` would
+        read it)."""
+        return CenterlinePx(
+            points_px=self.points_px + offset,
+            tip_px=self.tip_px + offset,
+            thickness_px=self.thickness_px,
+            u_tip_along_px=self.u_tip_along_px,
+            u_across_px=self.u_across_px,
+            background_level=self.__dict__["background_level"],
+        )
 
 
 #: The 8 neighbours of a pixel in raster order (row, then column): for a pixel
@@ -103,24 +159,106 @@ def _pixel_graph(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
     """
     rows, cols = pixel_indices(skeleton)
     n = rows.size
-    # Each pixel's raster index in the image padded by one pixel (so that no
-    # neighbour wraps to another row): increasing with the node number, so a
-    # neighbour's node is found by bisection, not through an image of indices.
+    # Each pixel's node number, in an image padded by one pixel (so that no
+    # neighbour wraps to another row), -1 off the skeleton: a neighbour's node is
+    # read off it.
     stride = skeleton.shape[1] + 2
     key = (rows + 1) * stride + (cols + 1)
+    nodes = np.full((skeleton.shape[0] + 2) * stride, -1, dtype=np.int32)
+    nodes[key] = np.arange(n, dtype=np.int32)
     steps = np.array([dr * stride + dc for dr, dc in _NEIGHBOURS])
-    target = key[:, None] + steps[None, :]
-    found = np.searchsorted(key, target)
-    np.minimum(found, max(n - 1, 0), out=found)
-    linked = key[found] == target if n else np.zeros(target.shape, dtype=bool)
+    found = nodes[key[:, None] + steps[None, :]]
+    linked = found >= 0
     # 32-bit indices, as scipy's own conversion makes (and as the shortest-path
     # search wants); 64-bit ones are checked and cast on every construction.
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.count_nonzero(linked, axis=1), out=indptr[1:])
     weights = np.broadcast_to(_NEIGHBOUR_WEIGHTS, linked.shape)[linked]
-    indices = found[linked].astype(np.int32)
+    indices = found[linked]
     graph = sparse.csr_matrix((weights, indices, indptr), shape=(n, n))
     return graph, np.column_stack([cols, rows]).astype(float)
+
+
+def _row_chain(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The skeleton's pixels (``rows``, ``cols`` in raster order) in their order along
+    it and the lengths of the steps between them, when its 8-connected pixel graph is
+    one chain that goes down the image row after row; else None.
+
+    That is when every row from the first to the last holds one run of pixels, each
+    row's run ``[a, b]`` and the next one's ``[c, d]`` have exactly one pair of
+    adjacent pixels (``c = b + 1``: the pair ``(b, c)``; ``d = a - 1``: ``(a, d)``;
+    or four equal columns), and each run between two others is entered at one end
+    and left at the other. The graph's edges are then the runs' steps and those
+    pairs, ``n - 1`` of them along the order below: the chain. A thin strip hanging
+    from the clamp, bent either way by less than a half turn, mostly has such a
+    skeleton; one with a fork, a loop or three pixels at a corner goes to the
+    shortest-path search.
+    """
+    n = rows.size
+    starts = np.flatnonzero(rows[1:] != rows[:-1])
+    starts += 1
+    starts = np.concatenate(([0], starts))
+    n_rows = starts.size
+    if rows[-1] - rows[0] + 1 != n_rows:
+        return None
+    ends = np.append(starts[1:], n)
+    ends -= 1
+    first, last = cols[starts], cols[ends]
+    counts = ends - starts + 1
+    if not np.array_equal(last - first + 1, counts):
+        return None
+    a, b, c, d = first[:-1], last[:-1], first[1:], last[1:]
+    single = a == b
+    right = c == b + 1  # left at b, the next run entered at c
+    left = d == a - 1  # left at a, the next run entered at d
+    if not np.all(right | left | (single & (c == d) & (a == c))):
+        return None
+    leaves_at_b = right | single
+    ascending = np.empty(n_rows, dtype=bool)  # run from its first column
+    ascending[0] = leaves_at_b[0] if n_rows > 1 else True
+    ascending[1:] = right | (c == d)
+    # A run between two others, entered at one end, must be left at the other.
+    if not np.all((ascending[1:-1] == leaves_at_b[1:]) | (counts[1:-1] == 1)):
+        return None
+    index = np.arange(n)
+    order = np.where(np.repeat(ascending, counts), index, np.repeat(starts + ends, counts) - index)
+    steps = np.ones(n - 1)
+    # The step down between two runs is straight when it leaves and enters at the
+    # same column, else diagonal.
+    straight = np.where(leaves_at_b, b, a) == np.where(ascending[1:], c, d)
+    steps[ends[:-1]] = np.where(straight, _NEIGHBOUR_WEIGHTS[1], _NEIGHBOUR_WEIGHTS[0])
+    return order, steps
+
+
+def _chain_path(
+    coordinates: np.ndarray, order: np.ndarray, steps: np.ndarray, start: int
+) -> np.ndarray:
+    """:func:`skeleton_main_path`'s path on a skeleton that is one chain
+    (:func:`_row_chain`: its nodes ``order`` along it, ``steps`` apart), from node
+    ``start`` to the farther end.
+
+    A chain has one path between two nodes, so the shortest-path search's distances
+    are the sums of the steps from ``start`` outwards, added in that order
+    (``cumsum``, not the pairwise ``sum``). They grow towards both ends, so the
+    farthest node (``argmax``: the first in raster order on a tie) is one of the
+    two ends. ``order`` reverses runs of nodes in place, so it is its own inverse.
+    """
+    n = order.size
+    at = int(order[start])
+    if at == 0:
+        to = n - 1
+    elif at == n - 1:
+        to = 0
+    else:
+        ahead = np.cumsum(steps[at:])[-1]
+        behind = np.cumsum(steps[:at][::-1])[-1]
+        if ahead != behind:
+            to = n - 1 if ahead > behind else 0
+        else:
+            to = n - 1 if order[n - 1] < order[0] else 0
+    if to > at:
+        return coordinates[order[at:]]
+    return coordinates[order[: at + 1][::-1]]
 
 
 def _bridge_pieces(
@@ -176,26 +314,38 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
     """
     from skimage.morphology import skeletonize
 
-    rows = np.flatnonzero(mask.any(axis=1))
-    if rows.size == 0:
+    if mask.dtype == bool and mask.ndim == 2:
+        left, top, width, height = cv2.boundingRect(mask.view(np.uint8))
+    else:
+        rows = np.flatnonzero(np.any(mask, axis=1))
+        cols = np.flatnonzero(np.any(mask, axis=0))
+        left, top = (int(cols[0]), int(rows[0])) if rows.size else (0, 0)
+        width = int(cols[-1]) + 1 - left if rows.size else 0
+        height = int(rows[-1]) + 1 - top if rows.size else 0
+    if width == 0:
         raise CenterlineError(
             "the strip's skeleton has 0 pixel(s): the mask is empty at this threshold"
         )
-    cols = np.flatnonzero(mask.any(axis=0))
     # Thinning is local: the mask's bounding box, one pixel of background around it,
     # gives the whole image's skeleton.
-    v0, u0 = max(int(rows[0]) - 1, 0), max(int(cols[0]) - 1, 0)
-    box = mask[v0 : int(rows[-1]) + 2, u0 : int(cols[-1]) + 2]
-    graph, coordinates = _pixel_graph(skeletonize(box))
-    coordinates += np.array([u0, v0], dtype=float)
-    if coordinates.shape[0] < 3:
+    v0, u0 = max(top - 1, 0), max(left - 1, 0)
+    box = mask[v0 : top + height + 1, u0 : left + width + 1]
+    skeleton = skeletonize(box)
+    rows, cols = pixel_indices(skeleton)
+    if rows.size < 3:
         raise CenterlineError(
-            f"the strip's skeleton has {coordinates.shape[0]} pixel(s); the strip is too "
+            f"the strip's skeleton has {rows.size} pixel(s); the strip is too "
             "short or too thin at this threshold"
         )
+    coordinates = np.column_stack([cols, rows]).astype(float)
+    coordinates += np.array([u0, v0], dtype=float)
     start = int(
         np.argmin(np.hypot(coordinates[:, 0] - start_px[0], coordinates[:, 1] - start_px[1]))
     )
+    chain = _row_chain(rows, cols)
+    if chain is not None:
+        return _chain_path(coordinates, *chain, start)
+    graph, _ = _pixel_graph(skeleton)
     # The graph is symmetric: searched as directed, each node's edges are scanned once
     # instead of once more through the transpose, which changes no distance or
     # predecessor (a second relaxation by an equal length does nothing).
@@ -213,21 +363,30 @@ def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.nd
         reachable = np.isfinite(distances)
     end = int(np.argmax(np.where(reachable, distances, -1.0)))
     links = predecessors.tolist()  # plain ints: walking a list beats indexing an array
-    path = [end]
-    while path[-1] != start:
-        path.append(links[path[-1]])
+    node = end
+    path = [node]
+    append = path.append
+    while node != start:
+        node = links[node]
+        append(node)
     return coordinates[path[::-1]]
 
 
 def _resample(points: np.ndarray, spacing_px: float) -> np.ndarray:
     """Points at equal arc-length spacing along a polyline (ends kept)."""
-    steps = np.hypot(*np.diff(points, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(steps)])
+    difference = points[1:] - points[:-1]
+    steps = np.hypot(difference[:, 0], difference[:, 1])
+    s = np.empty(steps.size + 1)
+    s[0] = 0.0
+    np.cumsum(steps, out=s[1:])
     if s[-1] == 0:
         return points[:1].copy()
     n = max(int(np.ceil(s[-1] / spacing_px)) + 1, 2)
     grid = np.linspace(0.0, s[-1], n)
-    return np.column_stack([np.interp(grid, s, points[:, 0]), np.interp(grid, s, points[:, 1])])
+    resampled = np.empty((n, 2))
+    resampled[:, 0] = np.interp(grid, s, points[:, 0])
+    resampled[:, 1] = np.interp(grid, s, points[:, 1])
+    return resampled
 
 
 @lru_cache(maxsize=64)
@@ -256,7 +415,7 @@ def _smooth(points: np.ndarray, window: int) -> np.ndarray:
         return points.copy()
     weights, edge = _savgol_operators(window)
     half = window // 2
-    windows = np.lib.stride_tricks.sliding_window_view(points, window, axis=0)
+    windows = _windows(points, window)
     smooth = np.empty_like(points, dtype=float)
     smooth[half : n - half] = windows @ weights
     smooth[:half] = edge @ points[:window]
@@ -264,11 +423,41 @@ def _smooth(points: np.ndarray, window: int) -> np.ndarray:
     return smooth
 
 
+def _windows(points: np.ndarray, window: int) -> np.ndarray:
+    """``np.lib.stride_tricks.sliding_window_view(points, window, axis=0)``: the same
+    view of the same memory (so the same products with it), made directly."""
+    if points.ndim != 2 or not points.flags.c_contiguous or points.shape[0] < window:
+        return np.lib.stride_tricks.sliding_window_view(points, window, axis=0)
+    step, column = points.strides
+    return np.ndarray(
+        (points.shape[0] - window + 1, points.shape[1], window),
+        dtype=points.dtype,
+        buffer=points,
+        strides=(step, column, step),
+    )
+
+
 def _tangents(points: np.ndarray) -> np.ndarray:
-    gradient = np.gradient(points, axis=0)
+    """Unit tangents along a curve: ``np.gradient(points, axis=0)`` normalised.
+
+    The gradient is numpy's with unit spacing and first-order ends, written out:
+    central differences over two, and the end differences over one (the same
+    operations, so the same numbers).
+    """
+    if points.ndim != 2 or points.shape[0] < 2 or points.dtype != np.float64:
+        gradient = np.gradient(points, axis=0)
+        norm = np.hypot(gradient[:, 0], gradient[:, 1])
+        norm[norm == 0] = 1.0
+        return gradient / norm[:, None]
+    gradient = np.empty_like(points)
+    np.subtract(points[2:], points[:-2], out=gradient[1:-1])
+    gradient[1:-1] /= 2.0
+    np.subtract(points[1], points[0], out=gradient[0])
+    np.subtract(points[-1], points[-2], out=gradient[-1])
     norm = np.hypot(gradient[:, 0], gradient[:, 1])
     norm[norm == 0] = 1.0
-    return gradient / norm[:, None]
+    gradient /= norm[:, None]
+    return gradient
 
 
 def _sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -297,7 +486,33 @@ def _sample_inside(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     on few temporaries: the cell's corner from ``floor`` (which is the truncation
     for points inside), the other three corners read through shifted views of the
     image instead of shifted indices.
+
+    Profiles of more than :data:`_SAMPLE_BLOCK` samples are sampled in blocks of
+    rows (each sample is computed on its own, so the same numbers): the temporaries
+    of a whole profile loop at once (400 kB each for a 1080p frame's strip) are
+    above the C allocator's mmap threshold (128 kiB), so each one was mapped and
+    faulted in anew, which cost more than the arithmetic; a block's stay below it.
     """
+    if u.ndim == 2 and u.shape == v.shape and u.size > _SAMPLE_BLOCK:
+        rows = max(_SAMPLE_BLOCK // u.shape[1], 1)
+        first = _sample_block(grey, u[:rows], v[:rows])
+        samples = np.empty(u.shape, dtype=first.dtype)
+        samples[:rows] = first
+        for start in range(rows, u.shape[0], rows):
+            stop = start + rows
+            samples[start:stop] = _sample_block(grey, u[start:stop], v[start:stop])
+        return samples
+    return _sample_block(grey, u, v)
+
+
+#: The most samples :func:`_sample_inside` computes at once (a block of profiles):
+#: 8-byte temporaries of 120 kiB, below glibc's default mmap threshold of 128 kiB.
+_SAMPLE_BLOCK = 15 * 1024
+
+
+def _sample_block(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`_sample_inside` of one block of points, all at once: the first version's
+    arithmetic (``tests/fast_path_references.py``: ``sample_inside``)."""
     height, width = grey.shape[:2]
     # The cell's top-left pixel; the last row and column use the cell before them
     # (with a fraction of 1), so every corner is inside the image.
@@ -332,8 +547,15 @@ def _sampling_image(levels: np.ndarray) -> np.ndarray:
 
     On integers below 2**24 the reference's float32 corner differences are exact,
     so float64 gives every sample bit for bit, with no mixed-precision arithmetic.
+    Better still, 8-bit levels are kept as int16 and 16-bit ones as int32 (an image
+    of at least 2 x 2 pixels, which :func:`_sample` reads by :func:`_sample_inside`):
+    the corners' differences are the same exact integers, and the interpolation,
+    float64 times an integer, converts them to the same float64 numbers; the corners
+    read are a quarter (a half) of the bytes.
     """
     if levels.dtype in (np.uint8, np.int8, np.uint16, np.int16):
+        if levels.ndim == 2 and levels.shape[0] >= 2 and levels.shape[1] >= 2:
+            return levels.astype(np.int16 if levels.dtype.itemsize == 1 else np.int32)
         return levels.astype(np.float64)
     return np.asarray(levels, dtype=np.float32)
 
@@ -386,55 +608,119 @@ def _profile_centres(
 
     Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
     found. The numbers of the first version (``tests/fast_path_references.py``),
-    with the columns each step can use cut out as views.
+    with the columns each step can use cut out as views, found once per sampling
+    grid (:func:`_profile_columns`), both sides' medians from one sort when they
+    have as many samples, and both edges' crossings interpolated together: the
+    same operations on each number, in fewer calls (a frame's profile loops and its
+    tip's few profiles are mostly the calls' own cost).
     """
     n_profiles, n_samples = profiles.shape
-    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    left_outer = outer & (offsets < 0)
-    right_outer = outer & (offsets > 0)
-    if not left_outer.any() or not right_outer.any():
-        left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
-    background_left = _row_medians(profiles, _columns(left_outer))
-    background_right = _row_medians(profiles, _columns(right_outer))
-    inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
-    inner_index = np.flatnonzero(inner)
-    lowest = inner_index[np.argmin(profiles[:, _columns(inner)], axis=1)]
+    left_columns, right_columns, inner_columns, inner_index = _profile_columns(
+        offsets, thickness, blur_sigma_px
+    )
+    background_left, background_right = _side_medians(profiles, left_columns, right_columns)
+    if isinstance(inner_columns, slice):
+        lowest = np.argmin(profiles[:, inner_columns], axis=1)
+        lowest += inner_columns.start
+    else:
+        lowest = inner_index[np.argmin(profiles[:, inner_columns], axis=1)]
     rows = np.arange(n_profiles)
     level = profiles[rows, lowest]
     half_left = 0.5 * (background_left + level)
     half_right = 0.5 * (background_right + level)
     # Left edge: the last sample left of the minimum that is at or above half level;
     # no minimum lies right of the last inner sample, so only the columns before it
-    # can hold one.
+    # can hold one. The columns are compared from ``split - 1`` down, so that the
+    # last one is the first ``argmax`` finds in a contiguous array (not in a
+    # reversed view of one).
     split = max(int(lowest.max()), 1)
-    above_left = profiles[:, :split] >= half_left[:, None]
-    above_left &= np.arange(split) < lowest[:, None]
-    k_left = split - 1 - np.argmax(above_left[:, ::-1], axis=1)
-    has_left = above_left[rows, k_left]  # argmax gives the first column when none is
-    k_left = np.where(has_left, k_left, 0)
+    above_left = profiles[:, split - 1 :: -1] >= half_left[:, None]
+    above_left &= np.arange(split - 1, -1, -1) < lowest[:, None]
+    first = np.argmax(above_left, axis=1)
+    has_left = above_left[rows, first]  # argmax gives the first column when none is
     # Right edge: the first sample right of the minimum at or above half level.
-    split = min(int(lowest.min()) + 1, n_samples - 1)
-    above_right = profiles[:, split:] >= half_right[:, None]
-    above_right &= np.arange(split, n_samples) > lowest[:, None]
+    split_right = min(int(lowest.min()) + 1, n_samples - 1)
+    above_right = profiles[:, split_right:] >= half_right[:, None]
+    above_right &= np.arange(split_right, n_samples) > lowest[:, None]
     k_right = np.argmax(above_right, axis=1)
     has_right = above_right[rows, k_right]
-    k_right = np.where(has_right, split + k_right, n_samples - 1)
+    # Both edges at once: the outer and inner samples of the left edges, then of the
+    # right ones (a missing edge is read at the end sample, as before).
+    k_outer = np.empty(2 * n_profiles, dtype=np.intp)
+    k_left, k_right_outer = k_outer[:n_profiles], k_outer[n_profiles:]
+    np.subtract(split - 1, first, out=k_left)
+    k_left *= has_left
+    np.add(k_right, split_right, out=k_right_outer)
+    k_right_outer[~has_right] = n_samples - 1
+    k_inner = np.empty_like(k_outer)
+    np.add(k_left, 1, out=k_inner[:n_profiles])
+    np.minimum(k_inner[:n_profiles], n_samples - 1, out=k_inner[:n_profiles])
+    np.subtract(k_right_outer, 1, out=k_inner[n_profiles:])
+    np.maximum(k_inner[n_profiles:], 0, out=k_inner[n_profiles:])
+    both_rows = np.concatenate((rows, rows))
+    half = np.concatenate((half_left, half_right))
     step = offsets[1] - offsets[0]
-
-    def crossing(k_outer: np.ndarray, k_inner: np.ndarray, half: np.ndarray) -> np.ndarray:
-        a, b = profiles[rows, k_outer], profiles[rows, k_inner]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = np.where(a != b, (a - half) / (a - b), 0.5)
-        return offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
-
-    k_left_inner = np.minimum(k_left + 1, n_samples - 1)
-    k_right_inner = np.maximum(k_right - 1, 0)
-    edge_left = crossing(k_left, k_left_inner, half_left)
-    edge_right = crossing(k_right, k_right_inner, half_right)
+    a, b = profiles[both_rows, k_outer], profiles[both_rows, k_inner]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fraction = np.where(a != b, (a - half) / (a - b), 0.5)
+    edges = offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
     contrast = np.minimum(background_left, background_right) - level
     good = has_left & has_right & (contrast > 0)
-    centre = np.where(good, 0.5 * (edge_left + edge_right), 0.0)
+    centre = np.where(good, 0.5 * (edges[:n_profiles] + edges[n_profiles:]), 0.0)
     return centre, good
+
+
+def _profile_columns(
+    offsets: np.ndarray, thickness: float, blur_sigma_px: float
+) -> tuple[slice | np.ndarray, slice | np.ndarray, slice | np.ndarray, np.ndarray]:
+    """The columns of :func:`_profile_centres`'s profiles (:func:`_columns`): each
+    side's outer samples, the inner ones, and the inner ones' indices; the same for
+    every call on a grid (the profile loop's, the tip's), so kept."""
+    key = (offsets.tobytes(), offsets.dtype.str, thickness, type(thickness))
+    key += (blur_sigma_px, type(blur_sigma_px))
+    found = _PROFILE_COLUMNS.get(key)
+    if found is None:
+        outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+        left_outer = outer & (offsets < 0)
+        right_outer = outer & (offsets > 0)
+        if not left_outer.any() or not right_outer.any():
+            left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
+        inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
+        inner_index = np.flatnonzero(inner)
+        found = (_columns(left_outer), _columns(right_outer), _columns(inner), inner_index)
+        for columns in found:
+            if isinstance(columns, np.ndarray):
+                columns.setflags(write=False)
+        if len(_PROFILE_COLUMNS) >= 64:
+            _PROFILE_COLUMNS.clear()
+        _PROFILE_COLUMNS[key] = found
+    return found
+
+
+#: :func:`_profile_columns`'s grids, by their offsets, thickness and blur.
+_PROFILE_COLUMNS: dict[tuple[object, ...], tuple[slice | np.ndarray, ...]] = {}
+
+
+def _side_medians(
+    profiles: np.ndarray, left: slice | np.ndarray, right: slice | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_row_medians` of the ``left`` and of the ``right`` columns, from one sort
+    of both when they are as many."""
+    n_profiles = profiles.shape[0]
+    parts = (profiles[:, left], profiles[:, right])
+    count = parts[0].shape[1]
+    if count == 0 or parts[1].shape[1] != count:
+        return _row_medians(profiles, left), _row_medians(profiles, right)
+    part = np.concatenate(parts)
+    part.sort(axis=1)
+    if np.isnan(part[:, -1]).any():
+        return _row_medians(profiles, left), _row_medians(profiles, right)
+    half = count // 2
+    if count % 2:
+        medians = part[:, half]
+    else:
+        medians = (part[:, half - 1] + part[:, half]) / 2
+    return medians[:n_profiles], medians[n_profiles:]
 
 
 def _background_level(grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> float:
@@ -525,7 +811,7 @@ def extract_centerline(
     path_length = float(np.hypot(*np.diff(path, axis=0).T).sum())
     area = np.count_nonzero(mask) if mask.dtype == bool else mask.sum()
     thickness = float(area) / max(path_length + 1.0, 1.0)
-    background = _background_level(levels, mask, thickness)
+    background = _BackgroundBand(levels, mask, thickness)  # computed when read
 
     # The skeleton's last ~thickness pixels may fork into the tip's corners: drop them,
     # and the first pixels too (the clamp end is joined to C directly).
@@ -561,8 +847,11 @@ def extract_centerline(
     smooth = _smooth(points, window)
     across = float(np.sqrt(np.mean(np.sum((points - smooth) ** 2, axis=1))))
 
-    tip, u_tip = _find_tip(sampled, points, offsets, thickness, blur_sigma_px)
-    points = _extend_to_tip(sampled, points, tip, offsets, thickness, blur_sigma_px, spacing_px)
+    curve = _tail_curve(points, thickness)  # the same for the tip and the extension
+    tip, u_tip = _find_tip(sampled, points, offsets, thickness, blur_sigma_px, curve=curve)
+    points = _extend_to_tip(
+        sampled, points, tip, offsets, thickness, blur_sigma_px, spacing_px, curve=curve
+    )
     clamp = np.asarray(clamp_px, dtype=float)
     # Join C to the body: drop body points above the top edge side of C.
     start = 0
@@ -646,6 +935,8 @@ def _extend_to_tip(
     thickness: float,
     blur_sigma_px: float,
     spacing_px: float,
+    *,
+    curve: _TailCurve | None = None,
 ) -> np.ndarray:
     """The body's points continued from its last point to near the tip, measured.
 
@@ -653,9 +944,11 @@ def _extend_to_tip(
     are trimmed, so the refined points end 4 to 8 px before the tip, and the shape's
     end tangent would be carried over that gap. Profiles across the tail's
     quadratic at ``spacing_px`` steps, up to :data:`END_MARGIN_THICKNESSES` of a
-    thickness before the tip, are refined as the body's are.
+    thickness before the tip, are refined as the body's are. ``curve`` is
+    :func:`_tail_curve` of ``points`` and ``thickness`` when already computed.
     """
-    curve = _tail_curve(points, thickness)
+    if curve is None:
+        curve = _tail_curve(points, thickness)
     reach = float((tip - curve.anchor) @ curve.direction) - END_MARGIN_THICKNESSES * thickness
     along = np.arange(spacing_px, reach + 1e-9, spacing_px)
     if along.size == 0:
@@ -674,21 +967,26 @@ def _find_tip(
     offsets: np.ndarray,
     thickness: float,
     blur_sigma_px: float,
+    *,
+    curve: _TailCurve | None = None,
 ) -> tuple[np.ndarray, float]:
     """March past the body's last point to the half-darkness end; return it and its u.
 
     Each profile across the march takes its own background, the median of its
     outer samples: a single level for the whole strip would read an illumination
     gradient or a shadow at the end as darkness (or its lack), and move the end.
+    ``curve`` is :func:`_tail_curve` of ``points`` and ``thickness`` when already
+    computed. The backgrounds are :func:`_row_medians` (numpy's medians, one sort).
     """
-    curve = _tail_curve(points, thickness)
+    if curve is None:
+        curve = _tail_curve(points, thickness)
     steps = np.arange(-2.0, thickness + 6.0 * blur_sigma_px + 4.0, 0.25)
     centres = curve.at(steps)
     u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
     v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
     samples = _sample(grey, u, v)
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    background = np.median(samples[:, outer], axis=1)
+    background = _row_medians(samples, _columns(outer))
     darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
     body = darkness[steps <= 0.0]
     plateau = float(np.median(body)) if body.size else float(darkness.max())

@@ -10,6 +10,7 @@ import csv
 import io
 import json
 import math
+import re
 import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -21,7 +22,14 @@ import numpy as np
 
 from metrology.errors import OutputExistsError
 
-__all__ = ["CsvBlock", "CsvRowWriter", "format_cell", "prepare_output_folder", "write_json"]
+__all__ = [
+    "Cells",
+    "CsvBlock",
+    "CsvRowWriter",
+    "format_cell",
+    "prepare_output_folder",
+    "write_json",
+]
 
 
 def format_cell(value: Any) -> str:
@@ -36,13 +44,39 @@ def format_cell(value: Any) -> str:
 
 
 def _format_column(values: np.ndarray) -> list[str]:
-    """:func:`format_cell` of each value of a 1-D array (floats without the per-cell
-    type checks: a run writes some 150 of them per frame)."""
-    if values.dtype.kind == "f":
-        return ["" if x != x else repr(x) for x in values.tolist()]
-    if values.dtype.kind in "iu":
-        return [str(x) for x in values.tolist()]
-    return [format_cell(x) for x in values.tolist()]
+    """:func:`format_cell` of each value of a 1-D array (a run writes some 650 of
+    them per frame).
+
+    Numbers are written by the ``repr`` of their list, which calls the numbers' own
+    ``repr`` without a Python call per cell; a float's text never holds ``nan``
+    except for NaN itself, which becomes the empty cell.
+    """
+    kind = values.dtype.kind
+    if kind not in "fiu":
+        return [format_cell(x) for x in values.tolist()]
+    if values.size == 0:
+        return []
+    text = repr(values.tolist())[1:-1]
+    if kind == "f":
+        text = text.replace("nan", "")
+    return text.split(", ")
+
+
+#: Characters that make the ``csv`` module quote a cell (the default dialect's
+#: delimiter, quote character and line ends).
+_QUOTED = re.compile(r'[,"\r\n]')
+
+
+class Cells(list):
+    """A column's cells already written as text: :meth:`CsvBlock.from_columns` takes
+    them as they are (as it takes a list of strings), without formatting them again.
+    Rows of one table that repeat another's numbers can share their text.
+    """
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> Cells:
+        """The cells of a 1-D array, as :func:`format_cell` writes each value."""
+        return cls(_format_column(np.asarray(values)))
 
 
 @dataclass(frozen=True)
@@ -73,10 +107,11 @@ class CsvBlock:
         ----------
         header : sequence of str
             The table's columns, in order.
-        columns : mapping of str to (N,) array_like or scalar
-            Each value is a 1-D array (one cell per row) or a scalar repeated on
-            every row; a column of ``header`` left out is empty. Cells are
-            formatted as by :func:`format_cell`.
+        columns : mapping of str to (N,) array_like, Cells or scalar
+            Each value is a 1-D array (one cell per row), its cells already
+            written (:class:`Cells`), or a scalar repeated on every row; a column
+            of ``header`` left out is empty. Cells are formatted as by
+            :func:`format_cell`.
 
         Raises
         ------
@@ -87,14 +122,36 @@ class CsvBlock:
         unknown = set(columns) - set(header)
         if unknown:
             raise KeyError(f"block has columns not in the header: {sorted(unknown)}")
-        n_rows = max((np.size(v) for v in columns.values() if np.ndim(v) == 1), default=1)
+        n_rows = max(
+            (
+                len(v) if isinstance(v, Cells) else np.size(v)
+                for v in columns.values()
+                if isinstance(v, Cells) or np.ndim(v) == 1
+            ),
+            default=1,
+        )
         cells = []
+        # Cells of numbers, and scalars without a character to quote, are written as
+        # they are: their rows are joined here, as the csv module would write them.
+        # A row of one empty cell (which it writes as two quotes) never comes from
+        # two columns or more.
+        plain = len(header) > 1
         for name in header:
             value = columns.get(name)
-            if np.ndim(value) == 1:
-                cells.append(_format_column(np.asarray(value)))
+            if isinstance(value, Cells):
+                cells.append(value)
+                plain = plain and len(value) == n_rows and not _QUOTED.search("".join(value))
+            elif np.ndim(value) == 1:
+                array = np.asarray(value)
+                cells.append(_format_column(array))
+                plain = plain and array.dtype.kind in "fiu" and len(cells[-1]) == n_rows
             else:
-                cells.append([format_cell(value)] * n_rows)
+                cell = format_cell(value)
+                cells.append([cell] * n_rows)
+                plain = plain and _QUOTED.search(cell) is None
+        if plain:
+            text = "\r\n".join(map(",".join, zip(*cells, strict=True))) + "\r\n" if n_rows else ""
+            return cls(header, text, n_rows)
         buffer = io.StringIO(newline="")
         csv.writer(buffer).writerows(zip(*cells, strict=True))
         return cls(header, buffer.getvalue(), n_rows)

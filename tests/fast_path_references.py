@@ -3,14 +3,24 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import math
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.interpolate import BSpline, make_lsq_spline
+from scipy.sparse import csgraph
 
+from metrology import centerline as cl
+from metrology import results
+from metrology import segmentation as seg
 from metrology.errors import MetrologyError
+from metrology.full import Window
+from metrology.results import CsvBlock
 from metrology.shape import END_CURVATURE_KNOTS, MAX_CORRELATION_LAG, ShapeFit
 
 
@@ -366,4 +376,808 @@ def fit_shape_reference(
         n_points=int(points.shape[0]),
         noise_sigma_mm=float(sigma),
         noise_correlation=tuple(correlation),
+    )
+
+
+# --- the skeleton's path, before the chain fast path ----------------------------------
+# metrology.centerline.skeleton_main_path with its pixel graph found by bisection and
+# every path found by the shortest-path search; the bridging is the library's.
+
+_NEIGHBOURS = cl._NEIGHBOURS
+_NEIGHBOUR_WEIGHTS = cl._NEIGHBOUR_WEIGHTS
+_bridge_pieces = cl._bridge_pieces
+CenterlineError = cl.CenterlineError
+
+
+def _pixel_graph(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """8-connected graph of skeleton pixels; edge weights 1 or sqrt(2).
+
+    Nodes are the pixels in raster order. The matrix is built in compressed rows
+    directly, each row's neighbours in raster order: sorted, without duplicates,
+    the canonical form that assembling the edges as coordinates and converting
+    (``tests/fast_path_references.py``) gives.
+    """
+    rows, cols = pixel_indices(skeleton)
+    n = rows.size
+    # Each pixel's raster index in the image padded by one pixel (so that no
+    # neighbour wraps to another row): increasing with the node number, so a
+    # neighbour's node is found by bisection, not through an image of indices.
+    stride = skeleton.shape[1] + 2
+    key = (rows + 1) * stride + (cols + 1)
+    steps = np.array([dr * stride + dc for dr, dc in _NEIGHBOURS])
+    target = key[:, None] + steps[None, :]
+    found = np.searchsorted(key, target)
+    np.minimum(found, max(n - 1, 0), out=found)
+    linked = key[found] == target if n else np.zeros(target.shape, dtype=bool)
+    # 32-bit indices, as scipy's own conversion makes (and as the shortest-path
+    # search wants); 64-bit ones are checked and cast on every construction.
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.count_nonzero(linked, axis=1), out=indptr[1:])
+    weights = np.broadcast_to(_NEIGHBOUR_WEIGHTS, linked.shape)[linked]
+    indices = found[linked].astype(np.int32)
+    graph = sparse.csr_matrix((weights, indices, indptr), shape=(n, n))
+    return graph, np.column_stack([cols, rows]).astype(float)
+
+
+pixel_graph_by_bisection = _pixel_graph
+
+
+def skeleton_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.ndarray:
+    """The skeleton's longest geodesic path starting next to ``start_px``.
+
+    Parameters
+    ----------
+    mask : (H, W) ndarray of bool
+        The strip's pixels.
+    start_px : (float, float)
+        Where the path starts (the clamp), ``(u, v)``.
+
+    Returns
+    -------
+    (N, 2) ndarray of float
+        Pixel centres ``(u, v)`` from the start to the far end. A mask in pieces (a
+        strip joined across small gaps) has its skeleton's pieces bridged, nearest
+        first, so the path steps across each gap.
+
+    Raises
+    ------
+    CenterlineError
+        An empty mask or a skeleton of fewer than three pixels.
+    """
+    from skimage.morphology import skeletonize
+
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        raise CenterlineError(
+            "the strip's skeleton has 0 pixel(s): the mask is empty at this threshold"
+        )
+    cols = np.flatnonzero(mask.any(axis=0))
+    # Thinning is local: the mask's bounding box, one pixel of background around it,
+    # gives the whole image's skeleton.
+    v0, u0 = max(int(rows[0]) - 1, 0), max(int(cols[0]) - 1, 0)
+    box = mask[v0 : int(rows[-1]) + 2, u0 : int(cols[-1]) + 2]
+    graph, coordinates = _pixel_graph(skeletonize(box))
+    coordinates += np.array([u0, v0], dtype=float)
+    if coordinates.shape[0] < 3:
+        raise CenterlineError(
+            f"the strip's skeleton has {coordinates.shape[0]} pixel(s); the strip is too "
+            "short or too thin at this threshold"
+        )
+    start = int(
+        np.argmin(np.hypot(coordinates[:, 0] - start_px[0], coordinates[:, 1] - start_px[1]))
+    )
+    # The graph is symmetric: searched as directed, each node's edges are scanned once
+    # instead of once more through the transpose, which changes no distance or
+    # predecessor (a second relaxation by an equal length does nothing).
+    distances, predecessors = csgraph.dijkstra(
+        graph, directed=True, indices=start, return_predecessors=True
+    )
+    reachable = np.isfinite(distances)
+    if not reachable.all():
+        # The skeleton is in pieces (every pixel reachable means it is one piece, and
+        # bridging leaves one piece as it is).
+        graph = _bridge_pieces(graph, coordinates, start)
+        distances, predecessors = csgraph.dijkstra(
+            graph, directed=True, indices=start, return_predecessors=True
+        )
+        reachable = np.isfinite(distances)
+    end = int(np.argmax(np.where(reachable, distances, -1.0)))
+    links = predecessors.tolist()  # plain ints: walking a list beats indexing an array
+    path = [end]
+    while path[-1] != start:
+        path.append(links[path[-1]])
+    return coordinates[path[::-1]]
+
+
+# --- resampling, smoothing and tangents, before their fast paths ----------------------
+
+_savgol_operators = cl._savgol_operators
+
+
+def resample(points: np.ndarray, spacing_px: float) -> np.ndarray:
+    """Points at equal arc-length spacing along a polyline (ends kept)."""
+    steps = np.hypot(*np.diff(points, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(steps)])
+    if s[-1] == 0:
+        return points[:1].copy()
+    n = max(int(np.ceil(s[-1] / spacing_px)) + 1, 2)
+    grid = np.linspace(0.0, s[-1], n)
+    return np.column_stack([np.interp(grid, s, points[:, 0]), np.interp(grid, s, points[:, 1])])
+
+
+def smooth(points: np.ndarray, window: int) -> np.ndarray:
+    """Savitzky-Golay smoothing (quadratic) along the curve, window clipped to its length.
+
+    The same filter as ``scipy.signal.savgol_filter(points, window, 2, axis=0,
+    mode="interp")``, with its weights computed once per window length.
+    """
+    n = points.shape[0]
+    window = min(window, n if n % 2 else n - 1)
+    if window < 5:
+        return points.copy()
+    weights, edge = _savgol_operators(window)
+    half = window // 2
+    windows = np.lib.stride_tricks.sliding_window_view(points, window, axis=0)
+    smooth = np.empty_like(points, dtype=float)
+    smooth[half : n - half] = windows @ weights
+    smooth[:half] = edge @ points[:window]
+    smooth[n - half :] = (edge @ points[::-1][:window])[::-1]
+    return smooth
+
+
+def tangents(points: np.ndarray) -> np.ndarray:
+    gradient = np.gradient(points, axis=0)
+    norm = np.hypot(gradient[:, 0], gradient[:, 1])
+    norm[norm == 0] = 1.0
+    return gradient / norm[:, None]
+
+
+# --- segmentation, before its fast paths -----------------------------------------------
+# metrology.segmentation.segment_strip with the components labelled over the whole
+# image, the strip's border contacts read off its mask and its holes found by a flood
+# fill; the far end, the flood fill and StripMask are the library's.
+
+StripMask = seg.StripMask
+TRACKING_MARGIN_PX = seg.TRACKING_MARGIN_PX
+_far_end = seg._far_end
+_has_hole = seg._has_hole
+pixel_indices = seg.pixel_indices
+
+
+def _components(dark: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """8-connected components of a uint8 image: labels and, for each label,
+    ``[left, top, width, height, area]``.
+
+    The labels and the components' rows of ``cv2.connectedComponentsWithStats``
+    (row 0, the background, is left zero: nothing reads it). OpenCV's statistics
+    pass costs several times its labelling; here they come from the few dark
+    pixels only, grouped by label.
+    """
+    count, labels = cv2.connectedComponents(dark, connectivity=8)
+    stats = np.zeros((count, 5), dtype=np.int32)
+    points = cv2.findNonZero(dark)  # (column, row) pairs, in raster order
+    if points is None:
+        return labels, stats
+    points = points.reshape(-1, 2)
+    cols, rows = points[:, 0], points[:, 1]
+    label = labels.ravel()[rows.astype(np.intp) * labels.shape[1] + cols]
+    order = np.argsort(label, kind="stable")
+    label, rows, cols = label[order], rows[order], cols[order]
+    starts = np.flatnonzero(np.concatenate(([True], label[1:] != label[:-1])))
+    which = label[starts]
+    left, right = np.minimum.reduceat(cols, starts), np.maximum.reduceat(cols, starts)
+    top, bottom = np.minimum.reduceat(rows, starts), np.maximum.reduceat(rows, starts)
+    stats[which, cv2.CC_STAT_LEFT] = left
+    stats[which, cv2.CC_STAT_TOP] = top
+    stats[which, cv2.CC_STAT_WIDTH] = right - left + 1
+    stats[which, cv2.CC_STAT_HEIGHT] = bottom - top + 1
+    stats[which, cv2.CC_STAT_AREA] = np.diff(np.append(starts, label.size))
+    return labels, stats
+
+
+def _component_mask(labels: np.ndarray, stats: np.ndarray, label: int) -> np.ndarray:
+    """``labels == label``, compared only inside the component's bounding box."""
+    mask = np.zeros(labels.shape, dtype=bool)
+    box = _union_box(stats, {label})
+    mask[box] = labels[box] == label
+    return mask
+
+
+def _union_box(stats: np.ndarray, labels: set[int]) -> tuple[slice, slice]:
+    """Rows and columns of the bounding box of the components ``labels``."""
+    x, y, w, h = (stats[sorted(labels), k] for k in range(4))
+    return slice(int(y.min()), int((y + h).max())), slice(int(x.min()), int((x + w).max()))
+
+
+def _others_near(stats: np.ndarray, label: int, distance_px: float) -> bool:
+    """Whether any other component's bounding box comes within ``distance_px`` of
+    the bounding box of component ``label`` (stats of connectedComponentsWithStats)."""
+    x, y, w, h = (stats[:, k].astype(float) for k in range(4))
+    gap_u = np.maximum(np.maximum(x[label] - (x + w - 1), x - (x[label] + w[label] - 1)), 0)
+    gap_v = np.maximum(np.maximum(y[label] - (y + h - 1), y - (y[label] + h[label] - 1)), 0)
+    near = np.hypot(gap_u, gap_v) <= distance_px
+    near[[0, label]] = False  # the background and the component itself
+    return bool(near.any())
+
+
+def _component_at(labels: np.ndarray, point: tuple[float, float], radius_px: float) -> int:
+    """Label of the dark component nearest to ``point`` within ``radius_px`` (0: none)."""
+    u, v = point
+    height, width = labels.shape
+    r = int(np.ceil(radius_px))
+    u0, u1 = max(int(np.floor(u)) - r, 0), min(int(np.ceil(u)) + r + 1, width)
+    v0, v1 = max(int(np.floor(v)) - r, 0), min(int(np.ceil(v)) + r + 1, height)
+    window = labels[v0:v1, u0:u1]
+    rows, cols = pixel_indices(window)
+    if rows.size == 0:
+        return 0
+    distance = np.hypot(cols + u0 - u, rows + v0 - v)
+    nearest = int(np.argmin(distance))
+    if distance[nearest] > radius_px:
+        return 0
+    return int(window[rows[nearest], cols[nearest]])
+
+
+def segment_strip(
+    dark: np.ndarray,
+    *,
+    clamp_px: tuple[float, float],
+    max_gap_px: float = 6.0,
+    min_fragment_px: int = 6,
+    clamp_radius_px: float = 4.0,
+    previous_mask: np.ndarray | None = None,
+) -> StripMask:
+    """Select the strip's pixels: the dark component at the clamp, plus fragments.
+
+    Parameters
+    ----------
+    dark : (H, W) ndarray of bool
+        Dark pixels (the reference circle already removed).
+    clamp_px : (float, float)
+        The clamp point C, ``(u, v)``.
+    max_gap_px : float
+        Largest gap between the strip's free end and a fragment that continues it.
+    min_fragment_px : int
+        Smallest fragment (pixels) joined; smaller blobs are dust.
+    clamp_radius_px : float
+        How close to C the strip's first component must come.
+    previous_mask : (H, W) ndarray of bool, optional
+        The strip in the previous frame: when more than one piece could continue
+        the strip across a gap, the one where the strip was is followed; only
+        when that does not decide is the frame ambiguous.
+
+    Returns
+    -------
+    StripMask
+
+    Raises
+    ------
+    MetrologyError
+        No dark component at the clamp.
+    """
+    dark = np.ascontiguousarray(dark, dtype=np.uint8)
+    labels, stats = _components(dark)
+    first = _component_at(labels, (clamp_px[0], max(clamp_px[1], 0.0)), clamp_radius_px)
+    if first == 0:
+        raise MetrologyError(
+            f"no dark strip at the clamp point ({clamp_px[0]:.1f}, {clamp_px[1]:.1f}) px"
+        )
+    chosen = {first}
+    passed: set[int] = set()  # dust or blobs beside the end: looked at, not joined
+    ambiguous = False
+    mask = _component_mask(labels, stats, first)
+    # Join fragments that continue the strip beyond small gaps, nearest first; a speck
+    # in the gap does not stop the search for the fragment beyond it.
+    end = (
+        _far_end(mask, clamp_px)
+        if _others_near(stats, first, max_gap_px + 1.0)
+        else None  # nothing within reach of the strip: nothing to join
+    )
+    while end is not None:
+        candidate = _component_at(
+            np.where(np.isin(labels, list(chosen | passed)), 0, labels),
+            tuple(end),
+            max_gap_px + 1.0,
+        )
+        if candidate == 0:
+            break
+        if stats[candidate, cv2.CC_STAT_AREA] < min_fragment_px:
+            passed.add(candidate)
+            continue
+        fragment = _component_mask(labels, stats, candidate)
+        rows_f, cols_f = pixel_indices(fragment)
+        reach_fragment = np.hypot(cols_f - clamp_px[0], rows_f - clamp_px[1]).max()
+        reach_strip = np.hypot(end[0] - clamp_px[0], end[1] - clamp_px[1])
+        if reach_fragment <= reach_strip:
+            passed.add(candidate)  # it does not lead away from the clamp
+            continue
+        rivals = _continuations(
+            labels,
+            stats,
+            end,
+            clamp_px,
+            reach_strip,
+            chosen | passed | {candidate},
+            max_gap_px=max_gap_px,
+            min_fragment_px=min_fragment_px,
+        )
+        if rivals:
+            candidate, decided = _follow(labels, [candidate, *rivals], previous_mask)
+            ambiguous = ambiguous or not decided
+            fragment = _component_mask(labels, stats, candidate)
+        chosen.add(candidate)
+        mask |= fragment
+        # The strip now ends where the joined piece does, along the piece.
+        end = _far_end(fragment, (float(end[0]), float(end[1])))
+    height, width = mask.shape
+    touches = bool(mask[:, 0].any() or mask[:, width - 1].any() or mask[height - 1].any())
+    box = _union_box(stats, chosen)
+    has_hole = _has_hole(mask, box=box)
+    return StripMask(
+        mask=mask,
+        n_fragments=len(chosen),
+        touches_border=touches,
+        has_hole=has_hole,
+        ambiguous=ambiguous,
+    )
+
+
+def _follow(
+    labels: np.ndarray, candidates: list[int], previous_mask: np.ndarray | None
+) -> tuple[int, bool]:
+    """Of pieces that could each continue the strip, the one where it was last frame.
+
+    Returns the chosen label and whether the previous frame decided it (the best
+    piece overlaps the previous strip, grown by :data:`TRACKING_MARGIN_PX`, at
+    least twice as much as any other). Without a previous frame, the nearest
+    piece (the first) is kept, undecided.
+    """
+    if previous_mask is None:
+        return candidates[0], False
+    grown = cv2.dilate(
+        previous_mask.astype(np.uint8),
+        cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * TRACKING_MARGIN_PX + 1,) * 2),
+    ).astype(bool)
+    overlaps = [int(np.count_nonzero(grown & (labels == label))) for label in candidates]
+    order = np.argsort(overlaps)[::-1]
+    best, second = overlaps[order[0]], overlaps[order[1]] if len(order) > 1 else 0
+    return candidates[order[0]], best > 0 and best >= 2 * second
+
+
+def _continuations(
+    labels: np.ndarray,
+    stats: np.ndarray,
+    end: np.ndarray,
+    clamp_px: tuple[float, float],
+    reach_strip: float,
+    excluded: set[int],
+    *,
+    max_gap_px: float,
+    min_fragment_px: int,
+) -> list[int]:
+    """Other fragments that could equally continue the strip from ``end``."""
+    u, v = end
+    r = int(np.ceil(max_gap_px + 1.0))
+    height, width = labels.shape
+    window = labels[
+        max(int(v) - r, 0) : min(int(v) + r + 1, height),
+        max(int(u) - r, 0) : min(int(u) + r + 1, width),
+    ]
+    rivals = []
+    for label in np.unique(window):
+        if label == 0 or label in excluded or stats[label, cv2.CC_STAT_AREA] < min_fragment_px:
+            continue
+        rows, cols = pixel_indices(labels == label)
+        near = np.hypot(cols - u, rows - v).min() <= max_gap_px + 1.0
+        leads = np.hypot(cols - clamp_px[0], rows - clamp_px[1]).max() > reach_strip
+        if near and leads:
+            rivals.append(int(label))
+    return rivals
+
+
+# --- CSV blocks, before their fast path -------------------------------------------------
+
+format_cell = results.format_cell
+
+
+def format_column(values: np.ndarray) -> list[str]:
+    """:func:`format_cell` of each value of a 1-D array (floats without the per-cell
+    type checks: a run writes some 150 of them per frame)."""
+    if values.dtype.kind == "f":
+        return ["" if x != x else repr(x) for x in values.tolist()]
+    if values.dtype.kind in "iu":
+        return [str(x) for x in values.tolist()]
+    return [format_cell(x) for x in values.tolist()]
+
+
+def csv_block_from_columns(header: Sequence[str], columns: Mapping[str, Any]) -> CsvBlock:
+    """:meth:`metrology.results.CsvBlock.from_columns` as first written: format a
+    block given column-wise.
+
+    Parameters
+    ----------
+    header : sequence of str
+        The table's columns, in order.
+    columns : mapping of str to (N,) array_like or scalar
+        Each value is a 1-D array (one cell per row) or a scalar repeated on
+        every row; a column of ``header`` left out is empty. Cells are
+        formatted as by :func:`format_cell`.
+
+    Raises
+    ------
+    KeyError
+        A key of ``columns`` is not in ``header``.
+    """
+    cls = CsvBlock
+    header = tuple(header)
+    unknown = set(columns) - set(header)
+    if unknown:
+        raise KeyError(f"block has columns not in the header: {sorted(unknown)}")
+    n_rows = max((np.size(v) for v in columns.values() if np.ndim(v) == 1), default=1)
+    cells = []
+    for name in header:
+        value = columns.get(name)
+        if np.ndim(value) == 1:
+            cells.append(format_column(np.asarray(value)))
+        else:
+            cells.append([format_cell(value)] * n_rows)
+    buffer = io.StringIO(newline="")
+    csv.writer(buffer).writerows(zip(*cells, strict=True))
+    return cls(header, buffer.getvalue(), n_rows)
+
+
+# --- windows of full mode, before their fast paths -------------------------------------
+
+
+def window_around(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> Window | None:
+    """:meth:`metrology.full.Window.around` as first written: the bounding box of
+    ``mask``'s pixels (None when it has none)."""
+    cls = Window
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    u, v = origin
+    v0, v1 = v + int(rows[0]), v + int(rows[-1]) + 1
+    return cls(v0, v1, u + int(cols[0]), u + int(cols[-1]) + 1)
+
+
+def dark_blur_8u(grey: np.ndarray) -> np.ndarray:
+    """``cv2.GaussianBlur(grey, (0, 0), 0.8)`` of an 8-bit image, run along its
+    longer side.
+
+    The kernel and the border rule are the same across and down, and the 8-bit
+    filter sums in exact fixed point, rounding once at the end: the blur of the
+    transpose is the transpose of the blur. OpenCV's filter costs per row, so a
+    tall, narrow box (a hanging strip's) is blurred lying down, several times
+    faster.
+    """
+    if grey.shape[0] <= grey.shape[1]:
+        return cv2.GaussianBlur(grey, (0, 0), 0.8)
+    return cv2.GaussianBlur(np.ascontiguousarray(grey.T), (0, 0), 0.8).T
+
+
+# --- the shape's rows, before they shared cells -----------------------------------------
+
+_CENTERLINE_SAMPLES = 101
+
+
+def shape_rows(
+    frame: int, shape: ShapeFit, reference: Any, n_curvature: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """:func:`metrology.pipeline._shape_rows` as first written: the frame's
+    ``curvature.csv`` and ``centerlines.csv`` blocks, column-wise."""
+    s, kappa = shape.resample(n_curvature)
+    curvature = {
+        "frame": frame,
+        "s_mm": np.asarray(s, float),
+        "s_fraction": np.asarray(s, float) / shape.length_mm,
+        "kappa_per_mm": np.asarray(kappa, float),
+    }
+    grid = np.linspace(0.0, shape.length_mm, _CENTERLINE_SAMPLES)
+    centerline = {
+        "frame": frame,
+        "s_mm": grid,
+        "x_mm": np.interp(grid, shape.s_mm, shape.x_mm),
+        "y_mm": np.interp(grid, shape.s_mm, shape.y_mm),
+        "phi_deg": np.degrees(np.interp(grid, shape.s_mm, shape.phi_rad) - reference.phi0_rad),
+        "kappa_per_mm": np.interp(grid, shape.s_mm, shape.kappa_per_mm),
+    }
+    return curvature, centerline
+
+
+# --- centerline before the shared tail curve ------------------------------------------
+
+
+def profile_centres_with_views(
+    profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`metrology.centerline._profile_centres` before its kept columns, shared
+    sort and merged crossings.
+
+    Centre of each across-strip grey profile: the midpoint of its two half-level edges.
+
+    Each side's background level is the median of that side's outer samples, so a
+    soft shadow or an illumination gradient on one side moves neither edge: each
+    edge is where the profile crosses halfway between the strip's darkest level and
+    that side's own background.
+
+    Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
+    found. The numbers of the first version (``tests/fast_path_references.py``),
+    with the columns each step can use cut out as views.
+    """
+    n_profiles, n_samples = profiles.shape
+    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    left_outer = outer & (offsets < 0)
+    right_outer = outer & (offsets > 0)
+    if not left_outer.any() or not right_outer.any():
+        left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
+    background_left = cl._row_medians(profiles, cl._columns(left_outer))
+    background_right = cl._row_medians(profiles, cl._columns(right_outer))
+    inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
+    inner_index = np.flatnonzero(inner)
+    lowest = inner_index[np.argmin(profiles[:, cl._columns(inner)], axis=1)]
+    rows = np.arange(n_profiles)
+    level = profiles[rows, lowest]
+    half_left = 0.5 * (background_left + level)
+    half_right = 0.5 * (background_right + level)
+    # Left edge: the last sample left of the minimum that is at or above half level;
+    # no minimum lies right of the last inner sample, so only the columns before it
+    # can hold one.
+    split = max(int(lowest.max()), 1)
+    above_left = profiles[:, :split] >= half_left[:, None]
+    above_left &= np.arange(split) < lowest[:, None]
+    k_left = split - 1 - np.argmax(above_left[:, ::-1], axis=1)
+    has_left = above_left[rows, k_left]  # argmax gives the first column when none is
+    k_left = np.where(has_left, k_left, 0)
+    # Right edge: the first sample right of the minimum at or above half level.
+    split = min(int(lowest.min()) + 1, n_samples - 1)
+    above_right = profiles[:, split:] >= half_right[:, None]
+    above_right &= np.arange(split, n_samples) > lowest[:, None]
+    k_right = np.argmax(above_right, axis=1)
+    has_right = above_right[rows, k_right]
+    k_right = np.where(has_right, split + k_right, n_samples - 1)
+    step = offsets[1] - offsets[0]
+
+    def crossing(k_outer: np.ndarray, k_inner: np.ndarray, half: np.ndarray) -> np.ndarray:
+        a, b = profiles[rows, k_outer], profiles[rows, k_inner]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fraction = np.where(a != b, (a - half) / (a - b), 0.5)
+        return offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
+
+    k_left_inner = np.minimum(k_left + 1, n_samples - 1)
+    k_right_inner = np.maximum(k_right - 1, 0)
+    edge_left = crossing(k_left, k_left_inner, half_left)
+    edge_right = crossing(k_right, k_right_inner, half_right)
+    contrast = np.minimum(background_left, background_right) - level
+    good = has_left & has_right & (contrast > 0)
+    centre = np.where(good, 0.5 * (edge_left + edge_right), 0.0)
+    return centre, good
+
+
+def sample_inside(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`metrology.centerline._sample_inside` before its blocks of rows.
+
+    :func:`_sample` of points inside the image (``0 <= u <= W - 1``, ``0 <= v <= H - 1``).
+
+    The arithmetic is the reference's, operation for operation (the corners'
+    differences in the image's dtype, the interpolation in float64), done in place
+    on few temporaries: the cell's corner from ``floor`` (which is the truncation
+    for points inside), the other three corners read through shifted views of the
+    image instead of shifted indices.
+    """
+    height, width = grey.shape[:2]
+    # The cell's top-left pixel; the last row and column use the cell before them
+    # (with a fraction of 1), so every corner is inside the image.
+    u0 = np.floor(u)
+    v0 = np.floor(v)
+    np.minimum(u0, width - 2, out=u0)
+    np.minimum(v0, height - 2, out=v0)
+    corner = v0 * width
+    corner += u0
+    corner = corner.astype(np.intp)
+    flat = np.ascontiguousarray(grey).ravel()
+    top_left = np.take(flat, corner)
+    top_right = np.take(flat[1:], corner)
+    bottom_left = np.take(flat[width:], corner)
+    bottom_right = np.take(flat[width + 1 :], corner)
+    top_right -= top_left
+    bottom_right -= bottom_left
+    fu = np.subtract(u, u0, out=u0)
+    top = np.multiply(fu, top_right)
+    top += top_left
+    bottom = np.multiply(fu, bottom_right, out=fu)
+    bottom += bottom_left
+    bottom -= top
+    bottom *= np.subtract(v, v0, out=v0)
+    bottom += top
+    return bottom
+
+
+def sampling_image(levels: np.ndarray) -> np.ndarray:
+    """:func:`metrology.centerline._sampling_image` before its integer images.
+
+    The image the profiles sample: the grey levels in float32, as the reference
+    samples them, or for integer levels that float32 holds exactly, in float64.
+
+    On integers below 2**24 the reference's float32 corner differences are exact,
+    so float64 gives every sample bit for bit, with no mixed-precision arithmetic.
+    """
+    if levels.dtype in (np.uint8, np.int8, np.uint16, np.int16):
+        return levels.astype(np.float64)
+    return np.asarray(levels, dtype=np.float32)
+
+
+def sample_with_sample_inside(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`metrology.centerline._sample` as it was, on :func:`sample_inside`.
+
+    Bilinear grey levels at sub-pixel ``(u, v)``; the nearest edge value outside.
+
+    The same values as ``scipy.ndimage.map_coordinates(grey, [v, u], order=1,
+    mode="nearest")``: a point outside is moved to the nearest edge.
+    """
+    height, width = grey.shape[:2]
+    if height < 2 or width < 2:
+        return ndimage.map_coordinates(
+            grey, [v.ravel(), u.ravel()], order=1, mode="nearest"
+        ).reshape(u.shape)
+    if not (u.min() >= 0.0 and u.max() <= width - 1.0):
+        u = np.clip(u, 0.0, width - 1.0)
+    if not (v.min() >= 0.0 and v.max() <= height - 1.0):
+        v = np.clip(v, 0.0, height - 1.0)
+    return sample_inside(grey, u, v)
+
+
+def find_tip(
+    grey: np.ndarray,
+    points: np.ndarray,
+    offsets: np.ndarray,
+    thickness: float,
+    blur_sigma_px: float,
+) -> tuple[np.ndarray, float]:
+    """:func:`metrology.centerline._find_tip` before the shared tail curve.
+
+    March past the body's last point to the half-darkness end; return it and its u.
+
+    Each profile across the march takes its own background, the median of its
+    outer samples: a single level for the whole strip would read an illumination
+    gradient or a shadow at the end as darkness (or its lack), and move the end.
+    """
+    curve = cl._tail_curve(points, thickness)
+    steps = np.arange(-2.0, thickness + 6.0 * blur_sigma_px + 4.0, 0.25)
+    centres = curve.at(steps)
+    u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
+    v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
+    samples = sample_with_sample_inside(grey, u, v)
+    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    background = np.median(samples[:, outer], axis=1)
+    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
+    body = darkness[steps <= 0.0]
+    plateau = float(np.median(body)) if body.size else float(darkness.max())
+    if plateau <= 0:
+        return curve.anchor.copy(), float(thickness)
+    half = 0.5 * plateau
+    below = np.flatnonzero((darkness < half) & (steps > 0))
+    if below.size == 0:
+        return centres[-1].copy(), float(thickness)
+    k = int(below[0])
+    d0, d1 = darkness[k - 1], darkness[k]
+    fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
+    step_end = steps[k - 1] + fraction * (steps[k] - steps[k - 1])
+    tip = curve.at(np.array([step_end]))[0]
+    # Uncertainty along: noise of the integrated darkness over the slope at the crossing.
+    slope = abs(d0 - d1) / (steps[k] - steps[k - 1])
+    noise = float(np.std(np.diff(body)) / np.sqrt(2.0)) if body.size > 2 else 0.0
+    u_tip = noise / slope if slope > 0 else float(thickness)
+    return tip, float(max(u_tip, 0.005))
+
+
+def extend_to_tip(
+    grey: np.ndarray,
+    points: np.ndarray,
+    tip: np.ndarray,
+    offsets: np.ndarray,
+    thickness: float,
+    blur_sigma_px: float,
+    spacing_px: float,
+) -> np.ndarray:
+    """:func:`metrology.centerline._extend_to_tip` before the shared tail curve.
+
+    The body's points continued from its last point to near the tip, measured.
+
+    The skeleton stops about half a thickness short of the end and its last pixels
+    are trimmed, so the refined points end 4 to 8 px before the tip, and the shape's
+    end tangent would be carried over that gap. Profiles across the tail's
+    quadratic at ``spacing_px`` steps, up to :data:`cl.END_MARGIN_THICKNESSES` of a
+    thickness before the tip, are refined as the body's are.
+    """
+    curve = cl._tail_curve(points, thickness)
+    reach = float((tip - curve.anchor) @ curve.direction) - cl.END_MARGIN_THICKNESSES * thickness
+    along = np.arange(spacing_px, reach + 1e-9, spacing_px)
+    if along.size == 0:
+        return points
+    centres = curve.at(along)
+    normals = curve.normals(along)
+    u = centres[:, 0, None] + offsets[None, :] * normals[:, 0, None]
+    v = centres[:, 1, None] + offsets[None, :] * normals[:, 1, None]
+    samples = sample_with_sample_inside(grey, u, v)
+    shift, good = profile_centres(samples, offsets, thickness, blur_sigma_px)
+    return np.vstack([points, (centres + shift[:, None] * normals)[good]])
+
+
+def extract_centerline(
+    grey: np.ndarray,
+    mask: np.ndarray,
+    *,
+    clamp_px: tuple[float, float],
+    blur_sigma_px: float = 1.0,
+    spacing_px: float = 1.0,
+    iterations: int = 2,
+) -> cl.CenterlinePx:
+    """:func:`metrology.centerline.extract_centerline` before the shared tail curve, on
+    the first versions of the sampling image, the sampling and the profile centres
+    (the skeleton, smoothing and tangents are the library's)."""
+    levels = np.asarray(grey)
+    sampled = sampling_image(levels)
+    path = cl.skeleton_main_path(mask, clamp_px)
+    path_length = float(np.hypot(*np.diff(path, axis=0).T).sum())
+    area = np.count_nonzero(mask) if mask.dtype == bool else mask.sum()
+    thickness = float(area) / max(path_length + 1.0, 1.0)
+    background = cl._BackgroundBand(levels, mask, thickness)  # computed when read
+
+    # The skeleton's last ~thickness pixels may fork into the tip's corners: drop them,
+    # and the first pixels too (the clamp end is joined to C directly).
+    trim = int(np.ceil(0.75 * thickness)) + 1
+    body = path[: max(path.shape[0] - trim, 3)]
+    points = cl._resample(body, spacing_px)
+    half_window = 0.5 * thickness + 3.0 * blur_sigma_px + 1.5
+    offsets = np.arange(-half_window, half_window + 1e-9, 0.25)
+    window = int(2 * round(2.0 * thickness + 3.0) + 1)
+    for _ in range(max(iterations, 1)):
+        smooth = cl._smooth(points, window)
+        tangents = cl._tangents(smooth)
+        normals = np.column_stack([-tangents[:, 1], tangents[:, 0]])
+        u = np.multiply(offsets[None, :], normals[:, 0, None])
+        u += smooth[:, 0, None]
+        v = np.multiply(offsets[None, :], normals[:, 1, None])
+        v += smooth[:, 1, None]
+        # A profile that leaves the image reads repeated border pixels, not the strip
+        # (a strip entering the top edge at a slant): such points are dropped, and the
+        # clamp end is joined to C over the gap. Along a profile u and v are monotonic
+        # in the offset (rounding keeps that), so its ends are its extremes.
+        height, width = levels.shape[:2]
+        inside = cl._profiles_inside(u, v, width, height)
+        if inside.all() and height >= 2 and width >= 2:
+            samples = sample_inside(sampled, u, v)
+        else:
+            samples = sample_with_sample_inside(sampled, u, v)
+        shift, good = profile_centres(samples, offsets, thickness, blur_sigma_px)
+        if (good & inside).sum() >= 3:
+            good &= inside
+        points = smooth + shift[:, None] * normals
+        points = points[good] if good.sum() >= 3 else points
+    smooth = cl._smooth(points, window)
+    across = float(np.sqrt(np.mean(np.sum((points - smooth) ** 2, axis=1))))
+
+    tip, u_tip = find_tip(sampled, points, offsets, thickness, blur_sigma_px)
+    points = extend_to_tip(sampled, points, tip, offsets, thickness, blur_sigma_px, spacing_px)
+    clamp = np.asarray(clamp_px, dtype=float)
+    # Join C to the body: drop body points above the top edge side of C.
+    start = 0
+    while start < points.shape[0] - 2 and points[start, 1] <= clamp[1] + 0.5 * spacing_px:
+        start += 1
+    # Drop body points that the tip extension passes (where the path was trimmed short).
+    keep = np.ones(points.shape[0], dtype=bool)
+    keep[:start] = False
+    tail = max(points.shape[0] - int(np.ceil(3.0 * thickness / spacing_px)) - 2, start)
+    forward = (points[tail:] - tip) @ cl._end_direction(points)
+    keep[tail:] &= forward < -0.5 * spacing_px
+    body_points = points[keep]
+    return cl.CenterlinePx(
+        points_px=np.vstack([clamp[None, :], body_points]),
+        tip_px=tip,
+        thickness_px=thickness,
+        u_tip_along_px=u_tip,
+        u_across_px=across,
+        background_level=background,
     )
