@@ -172,9 +172,16 @@ def main(argv: list[str] | None = None) -> int:
     deflection_bias = np.array([np.mean(errors[f, "deflection_mm"]) for f in frames])
     seen_in_axial = float(axial_bias @ deflection / (deflection @ deflection))
     seen_in_deflection = float(-(deflection_bias @ axial) / (axial @ axial))
+    # A real axis error turns both components alike: fitted to both at once, the
+    # biases that project onto only one of them weigh less.
+    seen_in_both = float(
+        (axial_bias @ deflection - deflection_bias @ axial)
+        / (deflection @ deflection + axial @ axial)
+    )
     print(
         f"  axis error the components see (AXIS_MODEL_RAD): {seen_in_axial:+.2e} rad from "
-        f"the axial errors, {seen_in_deflection:+.2e} rad from the deflection's"
+        f"the axial errors, {seen_in_deflection:+.2e} rad from the deflection's, "
+        f"{seen_in_both:+.2e} rad from both"
     )
     # What theta_tip's u lacks, if anything: the spline's end tangents amplify the
     # points' small shape-dependent biases, which the residual scatter may not show.

@@ -436,12 +436,21 @@ class Window:
 
     @classmethod
     def around(cls, mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> Window | None:
-        """The bounding box of ``mask``'s pixels (None when it has none)."""
+        """The bounding box of ``mask``'s pixels (None when it has none).
+
+        A 2-D boolean mask's box is ``cv2.boundingRect``'s of its bytes (a pass over
+        them, where reducing along both axes makes two).
+        """
+        u, v = origin
+        if mask.dtype == bool and mask.ndim == 2 and mask.strides[1] == 1:
+            left, top, width, height = cv2.boundingRect(mask.view(np.uint8))
+            if width == 0:
+                return None
+            return cls(v + top, v + top + height, u + left, u + left + width)
         rows = np.flatnonzero(mask.any(axis=1))
         if rows.size == 0:
             return None
         cols = np.flatnonzero(mask.any(axis=0))
-        u, v = origin
         v0, v1 = v + int(rows[0]), v + int(rows[-1]) + 1
         return cls(v0, v1, u + int(cols[0]), u + int(cols[-1]) + 1)
 
@@ -492,8 +501,9 @@ def _dark_in_window(
     threshold: float,
     circle: CircleDetection | None,
     window: Window,
-) -> np.ndarray:
-    """:func:`_dark_mask` of the frame, computed in ``window`` only.
+) -> tuple[np.ndarray, tuple[slice, slice] | None]:
+    """:func:`_dark_mask` of the frame, computed in ``window`` only, and a box of it
+    (rows and columns of the window) outside which no pixel is dark, when known.
 
     The blur runs on the window grown by its kernel's radius, so the result equals
     the whole frame's dark mask cut to the window, pixel for pixel.
@@ -501,12 +511,13 @@ def _dark_in_window(
     padded = window.grown(_DARK_BLUR_PAD_PX, grey.shape)
     source = grey[padded.slices]
     if source.dtype == np.uint8:
-        dark = _dark_near_darker(source, padded, threshold, window, grey.shape)
+        dark, box = _dark_near_darker(source, padded, threshold, window, grey.shape)
     else:
         dark = _cut(cv2.GaussianBlur(source, (0, 0), 0.8), padded, window) < threshold
+        box = None
     if circle is not None and _circle_near(circle, CIRCLE_MARGIN_PX, window):
         dark &= ~_circle_disc_in(window, grey.shape, circle, CIRCLE_MARGIN_PX)
-    return dark
+    return dark, box
 
 
 def _cut(array: np.ndarray, array_window: Window, window: Window) -> np.ndarray:
@@ -523,9 +534,11 @@ def _dark_near_darker(
     threshold: float,
     window: Window,
     shape: tuple[int, ...],
-) -> np.ndarray:
+) -> tuple[np.ndarray, tuple[slice, slice]]:
     """The blurred 8-bit ``source`` (covering ``padded``) darker than ``threshold``,
-    in ``window``; blurred only near pixels already darker.
+    in ``window``, blurred only near pixels already darker; and the box of the window
+    blurred (rows and columns of the window; empty when none is), outside which no
+    pixel is dark.
 
     OpenCV's 8-bit Gaussian is bit-exact fixed point with weights summing to one:
     a blurred pixel is never darker than the darkest pixel under its kernel. So a
@@ -535,18 +548,22 @@ def _dark_near_darker(
     the window is not dark.
     """
     dark = np.zeros((window.v1 - window.v0, window.u1 - window.u0), dtype=bool)
+    nothing = (slice(0, 0), slice(0, 0))
     left, top, width, height = cv2.boundingRect(_below(source, threshold).view(np.uint8))
     if width == 0:
-        return dark
+        return dark, nothing
     u, v = padded.origin
     darker = Window(v + top, v + top + height, u + left, u + left + width)
     near = darker.grown(_DARK_BLUR_RADIUS_PX, shape).intersection(window)
     if near is None:
-        return dark
+        return dark, nothing
     box = near.grown(_DARK_BLUR_PAD_PX, shape)  # inside ``padded``
     blurred = _dark_blur_8u(_cut(source, padded, box))
     _cut(dark, window, near)[...] = _below(_cut(blurred, box, near), threshold)
-    return dark
+    return dark, (
+        slice(near.v0 - window.v0, near.v1 - window.v0),
+        slice(near.u0 - window.u0, near.u1 - window.u0),
+    )
 
 
 def _below(grey: np.ndarray, threshold: float) -> np.ndarray:
@@ -566,11 +583,12 @@ def _dark_blur_8u(grey: np.ndarray) -> np.ndarray:
     filter sums in exact fixed point, rounding once at the end: the blur of the
     transpose is the transpose of the blur. OpenCV's filter costs per row, so a
     tall, narrow box (a hanging strip's) is blurred lying down, several times
-    faster.
+    faster (turned by ``cv2.transpose``, which moves the same bytes as numpy's
+    copy of the transpose, several times faster).
     """
     if grey.shape[0] <= grey.shape[1]:
         return cv2.GaussianBlur(grey, (0, 0), 0.8)
-    return cv2.GaussianBlur(np.ascontiguousarray(grey.T), (0, 0), 0.8).T
+    return cv2.GaussianBlur(cv2.transpose(grey), (0, 0), 0.8).T
 
 
 def _reaches_inner_edge(
@@ -627,11 +645,14 @@ END_SHARED_PX = 0.04
 END_FRAME_PX = 0.033
 END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
-#: The arc length's end-model term, px: the along-strip error of the tip (its
-#: shared and per-frame end terms, 0.052 px together) and the fit's shortening of
-#: tightly curled strips. The arc length's bias measured 0.039 px RMS clamped
-#: vertical (-0.05 to +0.10 px), 0.030 over clamp angles.
-ARC_END_MODEL_PX = 0.05
+#: The arc length's end-model term, px: the along-strip error of the tip and the
+#: fit's shortening of tightly curled strips, as the arc length's own bias measures
+#: them against rendered truth (``benchmarks.error_budget``, all 30 bent sweep
+#: frames): 0.038 px RMS clamped vertical (-0.05 to +0.10 px), 0.030 over clamp
+#: angles. The larger is taken. It is less than the tip's along-strip end terms
+#: (0.052 px together): part of the tip's outward offset is taken back by the fit's
+#: shortening.
+ARC_END_MODEL_PX = 0.038
 
 
 #: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
@@ -641,6 +662,24 @@ ARC_END_MODEL_PX = 0.05
 #: error of a strip clamped 3 or 6 degrees off vertical; clamped vertical, where the
 #: pixel grid's phase drifts slowly along the root, 1.2e-3 rad is missing.
 END_TANGENT_MODEL_RAD = 1.2e-3
+
+#: Pixel locking of the profile centres, px^2: a straight strip's centres are off
+#: by an amount that swings with where its edges fall on the pixel grid, with a
+#: standard deviation over sub-pixel positions of about this over the blur sigma
+#: (rendered, noise-free, clamped vertical: 0.038, 0.026, 0.021 and 0.014 px for a
+#: blur of 0.5, 0.7, 1.0 and 1.4 px). A strip along the grid has one phase over
+#: its whole length, so the fit's residuals do not show it.
+PROFILE_LOCK_PX2 = 0.018
+
+
+def profile_lock_px(blur_sigma_px: float) -> float:
+    """The profile centres' pixel locking (standard deviation, px) for a blur sigma.
+
+    The floor of the tip's across-strip u: where the strip's end lies along the
+    pixel grid, the fit's u (from the points' scatter) misses it. A sharper blur
+    than 0.5 px is taken as 0.5.
+    """
+    return PROFILE_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -665,10 +704,13 @@ AXIS_MIN_STRETCH_KNOTS = 2.0
 #: splits the displacement into (a bias the same for a whole series). Against
 #: rendered truth (``benchmarks.error_budget``) the parabola's tangent of a strip
 #: clamped vertical is off the true vertical by 2.1e-4 rad in every seed (scatter
-#: 1e-5), but the components see less: fitted as an axis turn, the axial and
-#: deflection errors give -1.7e-5 and +1.2e-4 rad clamped vertical, -1.2e-4 and
-#: -1.2e-5 over clamp angles of -6 to 6 degrees. The largest is taken.
-AXIS_MODEL_RAD = 1.2e-4
+#: 1e-5), but the components see less. An axis error turns both components alike
+#: (axial by +delta x deflection, the deflection by -delta x axial), so the turn is
+#: fitted to both at once: +7.5e-5 rad clamped vertical and -4.5e-5 rad over clamp
+#: angles of -6 to 6 degrees; the larger is taken. (Fitted to one component at a
+#: time, biases that project onto only that one give -2.2e-5 and +1.3e-4, -1.2e-4
+#: and -1.2e-5 rad: they disagree, so they are not an axis error.)
+AXIS_MODEL_RAD = 7.5e-5
 
 
 @dataclass(frozen=True)
@@ -1070,13 +1112,14 @@ def _segment_in_window(
         search = previous_window.union(at_clamp).grown(margin, shape)
     reach = int(np.ceil(SEGMENT_MAX_GAP_PX)) + 2
     while True:
-        dark = _dark_in_window(grey, reference.threshold, reference.circle, search)
+        dark, box = _dark_in_window(grey, reference.threshold, reference.circle, search)
         origin = np.array(search.origin, dtype=float)
         strip = segment_strip(
             dark,
             clamp_px=(clamp_px[0] - origin[0], clamp_px[1] - origin[1]),
             max_gap_px=SEGMENT_MAX_GAP_PX,
             previous_mask=None if previous_mask is None else previous_mask[search.slices],
+            within=box,
         )
         if search == whole or not _reaches_inner_edge(strip.mask, search, shape, reach):
             return strip, search
@@ -1103,8 +1146,7 @@ def _centerline_in_window(
         clamp_px=(clamp_px[0] - u0, clamp_px[1] - v0),
         blur_sigma_px=blur_sigma_px,
     )
-    shift = np.array([u0, v0], dtype=float)
-    return replace(line, points_px=line.points_px + shift, tip_px=line.tip_px + shift)
+    return line.shifted(np.array([u0, v0], dtype=float))
 
 
 def _missing(status: str, message: str) -> FullResult:
@@ -1192,13 +1234,14 @@ def measure_full_frame(
     tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
     normal = np.array([tangent[1], -tangent[0]])
     u_along_mm = centerline.u_tip_along_px / s
+    u_across_mm = max(shape.u_tip_across_mm, profile_lock_px(parameters.blur_sigma_px) / s)
     # Per-frame part (noise, fit, calibration, the shape-dependent end model along
     # the tip's tangent); the end model's common offset and the clamp's position are
     # the same in every frame, so they are kept apart: they cancel in displacements
     # and in the tip path.
     tip_cov = (
         (u_along_mm**2 + (END_FRAME_PX / s) ** 2) * np.outer(tangent, tangent)
-        + shape.u_tip_across_mm**2 * np.outer(normal, normal)
+        + u_across_mm**2 * np.outer(normal, normal)
         + (reference.u_calibration_px / s) ** 2 * np.eye(2)
     )
     common_cov = (END_COMMON_PX / s) ** 2 * np.eye(2)
@@ -1413,10 +1456,12 @@ class TipPath:
     The path is ``P = sum |T_i - T_(i-1)|``. To first order a tip moves P by
     ``(d_i - d_(i+1)) . dT_i``, with ``d_i`` the unit direction of the step into
     it: along a smooth trajectory the interior tips' errors nearly cancel and
-    only the ends and the turns count. Each tip's localisation covariance is
-    propagated so. The end offset shared by every frame (``b t_i`` along each
-    tip's tangent, :data:`END_SHARED_PX`) does not average out: it moves P by
-    ``b sum_i t_i . (d_i - d_(i+1))``, which grows with the trajectory's turning.
+    only the ends and the turns count. Each tip's covariance is propagated so;
+    the caller includes in it the end offset along the tip's tangent
+    (:data:`END_SHARED_PX`): over a trajectory that offset changes with the
+    tip's direction, and a single offset ``b`` shared by every frame, which would
+    move P by ``b sum_i t_i . (d_i - d_(i+1))``, overstates the path's errors
+    against rendered truth by 2-3 times (docs/uncertainty.md).
     """
 
     tips: list[np.ndarray] = field(default_factory=list)
@@ -1424,8 +1469,6 @@ class TipPath:
     length_mm: float = 0.0
     _settled_variance: float = 0.0
     _last_direction: np.ndarray | None = None
-    _last_tangent: np.ndarray | None = None
-    _settled_shared: float = 0.0
     _last_draws: np.ndarray | None = None
     _draw_lengths: np.ndarray | None = None
 
@@ -1434,22 +1477,15 @@ class TipPath:
         tip: np.ndarray,
         covariance: np.ndarray,
         tip_draws: np.ndarray | None = None,
-        *,
-        tangent: np.ndarray | None = None,
-        u_shared_mm: float = 0.0,
     ) -> tuple[float, float]:
         """Add the next frame's tip; return the path length so far and its u (mm).
 
         ``tip_draws`` (K, 2) are the tip under the calibration's drawn lenses: the
         path is followed under each, and their spread is the calibration's share.
-        ``tangent`` is the unit tip tangent along which the shared end offset, of
-        standard uncertainty ``u_shared_mm``, acts.
         """
         tip = np.asarray(tip, float)
-        tangent = np.zeros(2) if tangent is None else np.asarray(tangent, float)
         if not self.tips:
             self.tips, self.covariances = [tip], [covariance]
-            self._last_tangent = tangent
             self._last_draws = tip_draws
             if tip_draws is not None:
                 self._draw_lengths = np.zeros(tip_draws.shape[0])
@@ -1463,12 +1499,9 @@ class TipPath:
         before = self._last_direction if self._last_direction is not None else np.zeros(2)
         gradient = before - direction
         self._settled_variance += float(gradient @ previous_cov @ gradient)
-        self._settled_shared += float(self._last_tangent @ gradient)
         self._last_direction = direction
-        self._last_tangent = tangent
         self.tips, self.covariances = [tip], [covariance]
         variance = self._settled_variance + float(direction @ covariance @ direction)
-        variance += (u_shared_mm * (self._settled_shared + float(tangent @ direction))) ** 2
         if tip_draws is not None and self._last_draws is not None:
             steps = tip_draws - self._last_draws
             self._draw_lengths = self._draw_lengths + np.hypot(steps[:, 0], steps[:, 1])
@@ -1580,6 +1613,10 @@ def monte_carlo_uncertainties(
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
     chol0 = np.linalg.cholesky(cov0 + 1e-18 * np.eye(2))
+    tip_normal = np.array([tangent[1], -tangent[0]])
+    lock_extra = math.sqrt(
+        max((profile_lock_px(parameters.blur_sigma_px) / s) ** 2 - shape.u_tip_across_mm**2, 0.0)
+    )
     draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
     for _ in range(n_samples):
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
@@ -1594,6 +1631,9 @@ def monte_carlo_uncertainties(
         # The fit uses the tip only for its distance along the strip: the common
         # offset moves the fitted end as a whole, after the fit.
         tip = tip_raw + shift + (along + shared) * tangent
+        # Where the pixel locking floors the tip's across u, the fit's draws fall
+        # short of it: the rest is drawn as an offset across the end.
+        locking = lock_extra * rng.standard_normal() * tip_normal
         tip0 = (
             reference.tip0_mm
             + chol0 @ rng.standard_normal(2)
@@ -1611,7 +1651,7 @@ def monte_carlo_uncertainties(
             sample,
             tip0 * ratio,
             reference.phi0_rad,
-            tip_offset=common * ratio,
+            tip_offset=(common + locking) * ratio,
             length_offset=u_arc_extra * rng.standard_normal() * ratio,
             theta_offset=END_TANGENT_MODEL_RAD * rng.standard_normal(),
         )

@@ -39,6 +39,7 @@ from metrology.full import (
     full_reference,
     measure_full_frame,
     monte_carlo_uncertainties,
+    profile_lock_px,
 )
 from metrology.paper import (
     PaperParameters,
@@ -47,7 +48,7 @@ from metrology.paper import (
     measure_paper_frame_in_window,
     paper_reference,
 )
-from metrology.results import CsvBlock, CsvRowWriter, prepare_output_folder, write_json
+from metrology.results import Cells, CsvBlock, CsvRowWriter, prepare_output_folder, write_json
 
 __all__ = [
     "MEASUREMENT_COLUMNS",
@@ -373,13 +374,11 @@ def _add_tip_path(measured: MeasuredFrame, path: TipPath, references: References
     if full is None or full.tip_mm is None:
         return
     scale = references.full.scale
-    length, u_length = path.advance(
-        full.tip_mm,
-        full.tip_cov_mm2,
-        full.tip_draws_mm,
-        tangent=full.tip_tangent,
-        u_shared_mm=END_SHARED_PX / scale.scale_px_per_mm,
-    )
+    # The end offset along the tip's tangent enters each tip's covariance: over a
+    # trajectory it changes with the tip's direction (TipPath).
+    u_end = END_SHARED_PX / scale.scale_px_per_mm
+    covariance = full.tip_cov_mm2 + u_end**2 * np.outer(full.tip_tangent, full.tip_tangent)
+    length, u_length = path.advance(full.tip_mm, covariance, full.tip_draws_mm)
     rel = scale.u_scale_px_per_mm / scale.scale_px_per_mm
     measured.row["tip_path_mm"] = length
     measured.row["tip_path_mm_u"] = float(np.hypot(u_length, length * rel))
@@ -540,7 +539,27 @@ def _shape_rows(
         "phi_deg": np.degrees(np.interp(grid, shape.s_mm, shape.phi_rad) - reference.phi0_rad),
         "kappa_per_mm": np.interp(grid, shape.s_mm, shape.kappa_per_mm),
     }
+    _share_cells(curvature, centerline)
     return curvature, centerline
+
+
+def _share_cells(curvature: dict[str, Any], centerline: dict[str, Any]) -> None:
+    """Write the arc lengths and curvatures of both blocks once where they are the
+    same numbers: 51 samples from 0 to L are every other one of 101 (the same
+    ``linspace`` steps), and the curvature interpolated there is the same. Checked
+    bit for bit (``0.0`` and ``-0.0`` apart), so a column is shared only if equal."""
+    n_rows = np.size(curvature["s_mm"])
+    if n_rows < 2 or (_CENTERLINE_SAMPLES - 1) % (n_rows - 1):
+        return
+    step = (_CENTERLINE_SAMPLES - 1) // (n_rows - 1)
+    for name in ("s_mm", "kappa_per_mm"):
+        ours, theirs = curvature[name], centerline[name][::step]
+        if ours.dtype == theirs.dtype == np.float64 and np.array_equal(
+            ours.view(np.int64), theirs.view(np.int64)
+        ):
+            cells = Cells.of(centerline[name])
+            centerline[name] = cells
+            curvature[name] = Cells(cells[::step])
 
 
 def with_shape_csv(
@@ -549,7 +568,8 @@ def with_shape_csv(
     """The measured frame with its rows of ``curvature.csv`` and ``centerlines.csv``
     formatted (:attr:`MeasuredFrame.shape_csv`); unchanged without a shape.
 
-    Formatting takes some 150 cells a frame, so the workers do it where the
+    Formatting takes some 650 cells a frame (550 once the curvature samples
+    shared with the centerline are written once), so the workers do it where the
     frame was measured, and the parent only writes the text.
     """
     full = measured.full
@@ -643,7 +663,9 @@ def run_measurement(
         record["paper_reference"] = asdict(references.paper)
     if references.full is not None:
         record["full_reference"] = references.full.record()
-        record["uncertainty_budget"] = uncertainty_budget_record(references.full)
+        record["uncertainty_budget"] = uncertainty_budget_record(
+            references.full, blur_sigma_px=settings.full.blur_sigma_px
+        )
     json_path = out_dir / "run.json"
     write_json(json_path, record)
     counts: Counter[str] = Counter()
@@ -690,8 +712,12 @@ def run_measurement(
     return RunSummary(out_dir, sum(counts.values()), dict(counts), references, state)
 
 
-def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
-    """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``."""
+def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float) -> dict[str, Any]:
+    """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``.
+
+    ``blur_sigma_px`` is the measurement's blur parameter, which sets the floor of
+    the tip's across-strip u (:func:`metrology.full.profile_lock_px`).
+    """
     scale = reference.scale
     return {
         "method": "first order (GUM), standard uncertainties u (k = 1); U = 2u",
@@ -706,14 +732,16 @@ def uncertainty_budget_record(reference: FullReference) -> dict[str, Any]:
             "arc_length": ARC_END_MODEL_PX,
         },
         "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
+        "tip_across_floor_px": profile_lock_px(blur_sigma_px),
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "
-            "the end model's per-frame part) and across-strip fit uncertainty; the end "
-            "model's shared offset moves every frame's tip along its own tangent alike "
-            "(in displacements it is b (t - t(0)), along the tip path it adds up over the "
-            "trajectory's turns); theta_tip: the fit's end tangents from the points' "
-            "scatter plus the end-tangent model term; lengths also carry the scale term "
+            "the end model's per-frame part) and across-strip fit uncertainty, at least "
+            "the profiles' pixel locking (tip_across_floor_px); the end model's shared "
+            "offset moves every frame's tip along its own tangent alike (in displacements "
+            "it is b (t - t(0)); for the tip path it is each tip's own, as the offset "
+            "changes with the tip's direction); theta_tip: the fit's end tangents from the "
+            "points' scatter plus the end-tangent model term; lengths also carry the scale term "
             "q u(s) / s"
         ),
     }

@@ -92,15 +92,22 @@ FULL_LABELS = [
 
 
 #: Quantities whose median U is within 3 median |error| over these 8 series
-#: (2.6-2.8; the same over 12 series, ``ipmc validate --series 12``).
-HONEST_LABELS = ["tip x (mm)", "theta_tip (deg)", "mean curvature (1/mm)"]
+#: (2.7-2.9; over 12 series, ``ipmc validate --series 12``, 2.7-2.8).
+HONEST_LABELS = [
+    "tip x (mm)",
+    "theta_tip (deg)",
+    "mean curvature (1/mm)",
+    "tip path (mm)",
+]
 
 #: Median U / median |error| the others stay under. Over these 8 series: the
-#: deflection 3.0, the chord angle 3.5, the displacement 3.6, tip y 3.7, the arc
-#: length 3.9, the tip path 3.9, and the axial component 5.4, whose U is mostly the
-#: reference axis's model term (AXIS_MODEL_RAD times the deflection) while its
-#: errors do not show an axis error.
-RATIO_GUARD = 6.5
+#: deflection 3.05, the arc length 3.5, the displacement 3.7, tip y 3.9, the chord
+#: angle 4.05, and the axial component 5.3, whose errors are smallest on strips
+#: curled past 90 degrees, where its U, set by the end offsets along both tip
+#: tangents, is largest. The displacement, the deflection and the chord angle carry
+#: the profiles' pixel locking at the ends (``full.profile_lock_px``), which small
+#: bends need (the paper preset's coverage was 0.82-0.89 without it).
+RATIO_GUARD = 6.0
 
 
 @pytest.mark.parametrize("label", FULL_LABELS)
@@ -119,9 +126,8 @@ def test_u_is_not_inflated(sweep_validation, label):
 @pytest.mark.parametrize("label", sorted(set(FULL_LABELS) - set(HONEST_LABELS)))
 def test_u_of_the_other_quantities_stays_near_honest(sweep_validation, label):
     # Not all at the 3x target here: their errors are shape-dependent biases, small
-    # in most frames and larger in a few (the tip path's is mostly one shared end
-    # offset per series, so 8 series are 8 draws of it), while U is as honest as the
-    # others in RMS (error / u has an RMS of 0.6-1.05 over 12 series). A guard
+    # in most frames and larger in a few, while U is as honest as the
+    # others in RMS (error / u has an RMS of 0.65-1.04 over 12 series). A guard
     # against the budget getting worse.
     assert _quantity(sweep_validation, label).summary()["u_ratio"] <= RATIO_GUARD
 

@@ -1,0 +1,115 @@
+"""Pixel locking of the profile centres, and the uncertainty of small bends.
+
+A straight strip's profile centres are off by an amount that swings with where
+its edges fall on the pixel grid. Along the grid every profile has the same
+phase, so the fit's residuals cannot show it; the reference frame's tip and the
+clamp carry it, and a strip bent by a fraction of a degree moves its tip to
+another phase. These tests measure it on rendered strips placed at sub-pixel
+positions, against the renderer's truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from metrology import full
+from metrology.centerline import extract_centerline
+from metrology.full import FullParameters, full_reference, measure_full_frame, profile_lock_px
+from metrology.segmentation import auto_threshold, segment_strip
+from metrology.synth import make_preset, render_background, render_frame
+from metrology.synth.camera import scene_camera_model
+
+#: Sub-pixel positions of the clamp across the strip: one pixel in eighths.
+PHASES = np.arange(8) / 8.0
+CLAMP_U_PX = 725.0
+
+
+def _straight_strip_offset_px(blur_sigma_px: float, phase: float) -> float:
+    """Mean across error (px) of a noise-free straight strip's profile centres."""
+    spec = dataclasses.replace(
+        make_preset("sweep", n_frames=31, seed=1, dist_coeffs=()),
+        clamp_u_px=CLAMP_U_PX + phase,
+        theta_tip_deg=(0.0,),
+        blur_sigma_px=blur_sigma_px,
+        noise_sigma=0.0,
+        shot_noise_gain=0.0,
+        shadow_strength=0.0,
+        dust_count=0,
+        splash_count=0,
+        illumination_variation=0.0,
+    )
+    image, _ = render_frame(spec, 0, background=render_background(spec))
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    clamp = (CLAMP_U_PX + phase, -0.5)
+    dark = full._dark_mask(grey, auto_threshold(grey), None)
+    strip = segment_strip(dark, clamp_px=clamp)
+    line = extract_centerline(grey, strip.mask, clamp_px=clamp, blur_sigma_px=blur_sigma_px)
+    # The body away from both ends; the true centerline is the vertical u = clamp.
+    return float(np.mean(line.points_px[5:-5, 0]) - clamp[0])
+
+
+@pytest.mark.parametrize("blur_sigma_px", [0.7, 1.4])
+def test_the_locking_floor_is_the_profile_centres_own_swing(blur_sigma_px):
+    offsets = np.array([_straight_strip_offset_px(blur_sigma_px, p) for p in PHASES])
+    swing = float(np.std(offsets))
+    # The floor is the measured standard deviation over phases: neither far below
+    # it (the small bends' u would be understated) nor far above (inflated).
+    assert 0.75 * profile_lock_px(blur_sigma_px) <= swing <= 1.25 * profile_lock_px(blur_sigma_px)
+    # And it is a real effect at this blur: over a hundredth of a pixel.
+    assert swing > 0.01
+
+
+@pytest.fixture(scope="module")
+def small_bends():
+    """Deflection and displacement errors and U of strips bent by 0.1 to 3 degrees,
+    clamped at each sub-pixel phase, measured with the true camera."""
+    errors, expanded = [], []
+    for phase in PHASES:
+        spec = dataclasses.replace(
+            make_preset("sweep", n_frames=31, seed=3, dist_coeffs=()),
+            clamp_u_px=CLAMP_U_PX + phase,
+            theta_tip_deg=(0.0, 0.12, 0.48, 1.0, 3.0),
+        )
+        background = render_background(spec)
+        parameters = FullParameters(
+            circle_offset_mm=spec.background_offset_mm,
+            camera_distance_mm=spec.distance_mm,
+            blur_sigma_px=spec.blur_sigma_px,
+        )
+        reference = full_reference(
+            render_frame(spec, 0, background=background)[0],
+            parameters=parameters,
+            camera=scene_camera_model(spec),
+        )
+        for frame in range(1, len(spec.theta_tip_deg)):
+            image, truth = render_frame(spec, frame, background=background)
+            values = measure_full_frame(image, reference, parameters=parameters).values
+            errors.append(
+                [
+                    values["deflection_mm"] - truth.deflection_mm,
+                    values["displacement_mm"] - truth.displacement_mm,
+                ]
+            )
+            expanded.append([2 * values["deflection_mm_u"], 2 * values["displacement_mm_u"]])
+    return np.array(errors), np.array(expanded)
+
+
+def test_small_bends_are_within_u(small_bends):
+    errors, expanded = small_bends
+    # 32 frames per quantity: |error| <= U (k = 2) in at least 90 % of them. The
+    # locking of the tip's across position is up to 0.07 px here, against a fit u
+    # of 0.004 px for a strip this straight.
+    coverage = np.mean(np.abs(errors) <= expanded, axis=0)
+    assert coverage[0] >= 0.9 and coverage[1] >= 0.9
+
+
+def test_small_bends_are_not_judged_by_the_fit_alone(small_bends):
+    errors, _ = small_bends
+    # The errors are real and of the locking's size: without the floor most of
+    # these frames would be outside U (their U would be a few thousandths of a px).
+    deflection_error_px = np.abs(errors[:, 0]) * make_preset("sweep").scale_px_per_mm_sample_plane
+    assert np.quantile(deflection_error_px, 0.9) > 0.02
