@@ -1607,8 +1607,7 @@ def monte_carlo_uncertainties(
     u_common = END_COMMON_PX / s
     u_shared = END_SHARED_PX / s
     u_frame = END_FRAME_PX / s
-    # The arc length's end term is larger than the tip's along-strip ones.
-    u_arc_extra = math.sqrt(max(ARC_END_MODEL_PX**2 - END_FRAME_PX**2 - END_SHARED_PX**2, 0.0)) / s
+    u_arc_end = ARC_END_MODEL_PX / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
@@ -1626,7 +1625,8 @@ def monte_carlo_uncertainties(
         shift = u_clamp * rng.standard_normal(2)
         points[1:] += shift
         common = u_common * rng.standard_normal(2)
-        along = math.hypot(result.u_tip_along_mm, u_frame) * rng.standard_normal()
+        end_model = u_frame * rng.standard_normal()
+        along = result.u_tip_along_mm * rng.standard_normal() + end_model
         shared = u_shared * rng.standard_normal()
         # The fit uses the tip only for its distance along the strip: the common
         # offset moves the fitted end as a whole, after the fit.
@@ -1652,7 +1652,9 @@ def monte_carlo_uncertainties(
             tip0 * ratio,
             reference.phi0_rad,
             tip_offset=(common + locking) * ratio,
-            length_offset=u_arc_extra * rng.standard_normal() * ratio,
+            # The arc length's end model replaces the tip's (per frame and shared):
+            # its own measured bias, not the tip's along-strip offsets.
+            length_offset=(u_arc_end * rng.standard_normal() - end_model - shared) * ratio,
             theta_offset=END_TANGENT_MODEL_RAD * rng.standard_normal(),
         )
         for name in MONTE_CARLO_QUANTITIES:
