@@ -961,6 +961,31 @@ def _extend_to_tip(
     return np.vstack([points, (centres + shift[:, None] * normals)[good]])
 
 
+#: How far the march to the tip may go, in multiples of its first reach (a thickness
+#: plus six blur sigmas plus 4 px past the body's last point), when the end is not
+#: crossed within it: where the skeleton forks into one of the tip's corners, the
+#: body's points may stop a whole thickness shorter than usual.
+END_MARCH_REACHES = 3
+
+
+def _end_darkness(
+    grey: np.ndarray, curve: _TailCurve, offsets: np.ndarray, outer: np.ndarray, reach: float
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Steps along the tail's quadratic from 2 px before its anchor to ``reach``
+    beyond it, each profile's integrated darkness across them against its own
+    background (the median of its ``outer`` samples), and whether every profile lies
+    inside the image."""
+    steps = np.arange(-2.0, reach, 0.25)
+    centres = curve.at(steps)
+    u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
+    v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
+    samples = _sample(grey, u, v)
+    background = _row_medians(samples, _columns(outer))
+    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
+    height, width = grey.shape[:2]
+    return steps, darkness, bool(_profiles_inside(u, v, width, height).all())
+
+
 def _find_tip(
     grey: np.ndarray,
     points: np.ndarray,
@@ -980,22 +1005,26 @@ def _find_tip(
     """
     if curve is None:
         curve = _tail_curve(points, thickness)
-    steps = np.arange(-2.0, thickness + 6.0 * blur_sigma_px + 4.0, 0.25)
-    centres = curve.at(steps)
-    u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
-    v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
-    samples = _sample(grey, u, v)
+    reach = thickness + 6.0 * blur_sigma_px + 4.0
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    background = _row_medians(samples, _columns(outer))
-    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
-    body = darkness[steps <= 0.0]
-    plateau = float(np.median(body)) if body.size else float(darkness.max())
-    if plateau <= 0:
-        return curve.anchor.copy(), float(thickness)
-    half = 0.5 * plateau
-    below = np.flatnonzero((darkness < half) & (steps > 0))
-    if below.size == 0:
-        return centres[-1].copy(), float(thickness)
+    for march in range(1, END_MARCH_REACHES + 1):
+        steps, darkness, inside = _end_darkness(grey, curve, offsets, outer, march * reach)
+        if march > 1 and not inside:
+            # Past the image's edge the samples repeat its border: no end to read.
+            steps = steps[steps < reach]
+            break
+        body = darkness[steps <= 0.0]
+        plateau = float(np.median(body)) if body.size else float(darkness.max())
+        if plateau <= 0:
+            return curve.anchor.copy(), float(thickness)
+        half = 0.5 * plateau
+        below = np.flatnonzero((darkness < half) & (steps > 0))
+        if below.size:
+            break
+    if not below.size:
+        # No end within the longest march (or within the image): the first march's
+        # last step, with a thickness for its u.
+        return curve.at(np.array([steps[steps < reach][-1]]))[0], float(thickness)
     k = int(below[0])
     d0, d1 = darkness[k - 1], darkness[k]
     fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5

@@ -1044,22 +1044,31 @@ def find_tip(
     gradient or a shadow at the end as darkness (or its lack), and move the end.
     """
     curve = cl._tail_curve(points, thickness)
-    steps = np.arange(-2.0, thickness + 6.0 * blur_sigma_px + 4.0, 0.25)
-    centres = curve.at(steps)
-    u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
-    v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
-    samples = sample_with_sample_inside(grey, u, v)
+    reach = thickness + 6.0 * blur_sigma_px + 4.0
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    background = np.median(samples[:, outer], axis=1)
-    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
-    body = darkness[steps <= 0.0]
-    plateau = float(np.median(body)) if body.size else float(darkness.max())
-    if plateau <= 0:
-        return curve.anchor.copy(), float(thickness)
-    half = 0.5 * plateau
-    below = np.flatnonzero((darkness < half) & (steps > 0))
-    if below.size == 0:
-        return centres[-1].copy(), float(thickness)
+    # The march goes on, a reach at a time, while it has not crossed the end.
+    for march in range(1, cl.END_MARCH_REACHES + 1):
+        steps = np.arange(-2.0, march * reach, 0.25)
+        centres = curve.at(steps)
+        u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
+        v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
+        if march > 1 and not cl._profiles_inside(u, v, grey.shape[1], grey.shape[0]).all():
+            steps = steps[steps < reach]
+            break
+        samples = sample_with_sample_inside(grey, u, v)
+        background = np.median(samples[:, outer], axis=1)
+        darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1)
+        darkness *= 0.25
+        body = darkness[steps <= 0.0]
+        plateau = float(np.median(body)) if body.size else float(darkness.max())
+        if plateau <= 0:
+            return curve.anchor.copy(), float(thickness)
+        half = 0.5 * plateau
+        below = np.flatnonzero((darkness < half) & (steps > 0))
+        if below.size:
+            break
+    if not below.size:
+        return curve.at(np.array([steps[steps < reach][-1]]))[0], float(thickness)
     k = int(below[0])
     d0, d1 = darkness[k - 1], darkness[k]
     fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5

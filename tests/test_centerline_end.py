@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 
 import numpy as np
@@ -76,3 +77,49 @@ def test_body_points_reach_the_end_and_stay_on_the_centerline(phi_deg):
     # The same few hundredths across as the rest of the body (test_centerline).
     assert np.max(np.abs((body - clamp) @ normal)) < 0.06
     assert np.all(np.diff((body - clamp) @ direction) > 0.5)
+
+
+def test_the_end_is_found_where_the_skeleton_stops_a_thickness_short(tmp_path):
+    # A strip curled to 230 degrees, its tip pointing up and left at 37 degrees to the
+    # grid's diagonal, 3.3 px thick: thinning erodes the mask's end to a skeleton
+    # 6 px short of the tip (instead of about half a thickness), and the march from
+    # the body's last point must reach further than its usual span to cross the end.
+    # Before it did, the end was read at the march's last step with a u of one
+    # thickness, and theta_tip was 0.57 degree off.
+    from conftest import write_frames
+
+    from metrology.frames import open_frames
+    from metrology.full import FullParameters
+    from metrology.pipeline import MeasureSettings, run_measurement
+    from metrology.synth import make_preset, render_background, render_frame
+
+    spec = make_preset("sweep", seed=104)
+    assert spec.theta_tip_deg[23] == pytest.approx(230.0)
+    background = render_background(spec)
+    rendered = [render_frame(spec, index, background=background) for index in (0, 23)]
+    write_frames(tmp_path / "frames", [image for image, _ in rendered])
+    settings = MeasureSettings(
+        mode="full",
+        full=FullParameters(
+            circle_offset_mm=spec.background_offset_mm,
+            camera_distance_mm=spec.distance_mm,
+            blur_sigma_px=spec.blur_sigma_px,
+        ),
+    )
+    summary = run_measurement(open_frames(tmp_path / "frames"), tmp_path / "out", settings)
+    with (summary.out_dir / "measurements.csv").open() as file:
+        rows = list(csv.DictReader(file))
+    row, truth = rows[1], rendered[1][1]
+    assert row["status"] == "ok"
+    # The end read at the crossing: its u is the crossing's noise, not a thickness
+    # (0.26 mm), and the bending angle meets the validation's 0.5 degree target.
+    assert float(row["arc_length_mm_u"]) < 0.02
+    assert abs(float(row["theta_tip_deg"]) - truth.theta_tip_deg) < 0.5
+    # The tip in the image, where the lens's distortion does not enter: 0.71 px off
+    # before, 0.19 px now (measured), most of it across the strip, from the tail's
+    # quadratic carried 12 px past the body's last point; test_centerline bounds
+    # that extrapolation by 0.35 px.
+    error_px = np.hypot(
+        float(row["tip_u_px"]) - truth.tip_u_px, float(row["tip_v_px"]) - truth.tip_v_px
+    )
+    assert error_px < 0.35
