@@ -672,6 +672,7 @@ def _register_validate(subparsers) -> None:
             "  ipmc validate --preset large-angle --out validation-large\n"
             "  ipmc validate --preset sweep --frames 61 --scale-px-per-mm 15\n"
             "  ipmc validate --series 8\n"
+            "  ipmc validate --series 12 --draw-geometry\n"
             "renders the scene, calibrates its camera from rendered checkerboard views,\n"
             "measures in paper and full mode, prints errors per quantity and per band of\n"
             "bending angle with the targets, and writes DIR/validation.txt and errors.png"
@@ -714,6 +715,14 @@ def _register_validate(subparsers) -> None:
         default=20,
         help="checkerboard views rendered for the calibration",
     )
+    parser.add_argument(
+        "--draw-geometry",
+        action="store_true",
+        help="draw each series' sub-pixel layout from its seed (the clamp's column within "
+        "half a pixel, the strip's length within one more pixel), so that errors that "
+        "follow the pixel grid (the profiles' and the end's pixel locking) are drawn per "
+        "series too; by default every series has the preset's layout",
+    )
     parser.set_defaults(func=_run_validate)
 
 
@@ -741,6 +750,7 @@ def _run_validate(args: argparse.Namespace) -> int:
             series=args.series,
             calibration_views=args.calibration_views,
             overwrite=args.overwrite,
+            draw_geometry=args.draw_geometry,
             on_step=step,
             on_frame=lambda: bar.update(),
         )

@@ -39,6 +39,7 @@ __all__ = [
     "format_validation_table",
     "pool_quantities",
     "run_validation",
+    "sub_pixel_geometry",
 ]
 
 #: Bands of |theta_tip| (degrees) in the table.
@@ -488,6 +489,7 @@ def run_validation(
     on_frame: Callable[[], None] | None = None,
     plot: bool = True,
     overwrite: bool = False,
+    draw_geometry: bool = False,
 ) -> ValidationReport:
     """Render a preset, calibrate its camera, measure both modes, compare with the truth.
 
@@ -519,6 +521,11 @@ def run_validation(
         Write ``errors.png`` (of the pooled frames).
     overwrite : bool
         Replace the results of an earlier validation in ``out_dir``.
+    draw_geometry : bool
+        Draw each series' sub-pixel layout from its seed
+        (:func:`sub_pixel_geometry`): the clamp's column and the strip's length,
+        so that errors that follow the pixel grid's phase are drawn per series
+        too. By default every series has the preset's layout.
 
     Returns
     -------
@@ -551,6 +558,7 @@ def run_validation(
             camera_path=camera_path,
             step=lambda description, total, prefix=prefix: step(prefix + description, total),
             tick=tick,
+            draw_geometry=draw_geometry,
         )
         per_series.append(quantities)
     quantities = pool_quantities(per_series)
@@ -572,6 +580,8 @@ def run_validation(
         else:
             drawn, camera = "scene", f"camera model {camera_path}"
         n_pooled = len(quantities[0].error) if quantities else 0
+        if draw_geometry:
+            drawn += ", sub-pixel layout"
         heading = (
             f"validation on '{preset}': {series} series pooled, {n_pooled} frames "
             f"({spec.n_frames} per series), seeds {seeds[0]}..{seeds[-1]} ({drawn}), "
@@ -585,6 +595,36 @@ def run_validation(
     return ValidationReport(quantities, checks, table, out_dir, figure, series, per_series, seeds)
 
 
+def sub_pixel_geometry(seed: int) -> tuple[float, float]:
+    """The sub-pixel part of a validation series' layout, drawn from its seed.
+
+    A shift of the clamp's column within half a pixel either way and a length
+    added to the strip, within one pixel at the strip: where the strip's edges and
+    the reference tip's end fall on the pixel grid. Without it every series of a
+    run would share those phases, and the errors that follow them (the pixel
+    locking of the profiles and of the end) would be one draw for the whole run,
+    however many series it pools.
+
+    Parameters
+    ----------
+    seed : int
+        The series' seed (scene and calibration).
+
+    Returns
+    -------
+    clamp_shift_px : float
+        In [-0.5, 0.5).
+    length_extra_px : float
+        In [0, 1): pixels at the strip's scale.
+    """
+    rng = np.random.default_rng([seed, _GEOMETRY_STREAM])
+    return float(rng.uniform(-0.5, 0.5)), float(rng.uniform(0.0, 1.0))
+
+
+#: The random stream of :func:`sub_pixel_geometry`, apart from the render's own.
+_GEOMETRY_STREAM = 0x6E0
+
+
 def _validate_series(
     folder: Path,
     *,
@@ -596,6 +636,7 @@ def _validate_series(
     camera_path: Path | None,
     step: Callable[[str, int | None], None],
     tick: Callable[[], None],
+    draw_geometry: bool = False,
 ) -> tuple[SceneSpec, Path, list[QuantityErrors]]:
     """One series into ``folder``: render, calibrate (seed ``seed``), measure, evaluate.
 
@@ -610,6 +651,16 @@ def _validate_series(
     from metrology.undistortion import FrameUndistorter
 
     spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
+    if draw_geometry:
+        clamp_shift_px, length_extra_px = sub_pixel_geometry(seed)
+        spec = make_preset(
+            preset,
+            n_frames=n_frames,
+            scale_px_per_mm=scale_px_per_mm,
+            seed=seed,
+            clamp_u_px=spec.clamp_u_px + clamp_shift_px,
+            strip_length_mm=spec.strip_length_mm + length_extra_px * spec.distance_mm / spec.fx_px,
+        )
     step(f"render {preset}", spec.n_frames)
     scene = write_scene(spec, folder / "scene", progress=lambda done, total: tick())
     if camera_path is None:

@@ -140,3 +140,30 @@ def test_validate_refuses_a_series_count_below_one(value, tmp_path, capsys):
     assert exit_info.value.code == 2
     assert "--series" in capsys.readouterr().err
     assert not (tmp_path / "v").exists()
+
+
+def test_drawn_geometry_moves_the_clamp_and_the_strips_end_within_a_pixel(tmp_path):
+    # --draw-geometry: each series' clamp column within half a pixel of the
+    # preset's and its strip longer by less than a pixel, both from its seed, so
+    # that the pixel grid's phases at the clamp and at the reference tip differ
+    # between series (the default layout is the preset's in every series).
+    from metrology.synth import make_preset
+    from metrology.validate import sub_pixel_geometry
+
+    draws = [sub_pixel_geometry(seed) for seed in range(50)]
+    assert draws == [sub_pixel_geometry(seed) for seed in range(50)]
+    shifts, extras = np.array(draws).T
+    assert np.all((shifts >= -0.5) & (shifts < 0.5)) and np.all((extras >= 0) & (extras < 1))
+    assert shifts.std() > 0.2 and extras.std() > 0.2  # spread over the pixel, not fixed
+
+    out = tmp_path / "validation"
+    options = ["validate", "--frames", "3", "--calibration-views", "10", "--out", str(out)]
+    assert main([*options, "--series", "2", "--draw-geometry", "--seed", "3"]) == 0
+    assert "sub-pixel layout" in (out / "validation.txt").read_text()
+    for k, seed in enumerate((3, 4)):
+        scene = json.loads((out / f"series_{k}" / "scene" / "scene.json").read_text())["spec"]
+        nominal = make_preset("sweep", n_frames=3, seed=seed)
+        shift, extra = sub_pixel_geometry(seed)
+        assert scene["clamp_u_px"] == pytest.approx(nominal.clamp_u_px + shift)
+        scale = nominal.fx_px / nominal.distance_mm
+        assert scene["strip_length_mm"] == pytest.approx(nominal.strip_length_mm + extra / scale)
