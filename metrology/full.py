@@ -139,9 +139,10 @@ class FullReference:
     tip0_mm : (2,) ndarray
         T(0).
     tip0_cov_mm2 : (2, 2) ndarray
-        Its localisation covariance: the noise and the per-frame end term
-        (:data:`END_FRAME_PX` along its tangent), without the scale, the clamp and
-        the end offsets common to every frame.
+        Its localisation covariance: the noise and the per-frame end terms
+        (:data:`END_FRAME_PX` and the end's pixel locking, :func:`end_lock_px`,
+        along its tangent), without the scale, the clamp and the end offsets
+        common to every frame.
     tip0_tangent : (2,) ndarray
         Unit tangent at T(0): the end-model offset acts along it.
     u_calibration_px : float
@@ -670,6 +671,31 @@ END_TANGENT_MODEL_RAD = 1.2e-3
 #: blur of 0.5, 0.7, 1.0 and 1.4 px). A strip along the grid has one phase over
 #: its whole length, so the fit's residuals do not show it.
 PROFILE_LOCK_PX2 = 0.018
+
+
+#: Pixel locking of the tip's end, px^2: the half-darkness crossing of an end face
+#: that lies along the pixel rows (as a straight reference strip's does) is off by
+#: an amount that swings with where the end falls on the grid. Over sub-pixel end
+#: positions (rendered, noise-free, straight strips) its standard deviation is
+#: 0.051, 0.035, 0.020 and 0.011 px for a blur of 0.5, 0.7, 1.0 and 1.4 px with
+#: the end along the rows, 0.027-0.032 px at 45 degrees and under 0.02 px at 10-30
+#: degrees (blur 0.7). This over the blur sigma bounds the worst direction up to a
+#: blur of 0.7 px and the rest above it. The end model's terms were measured on
+#: one layout, with one phase for the reference tip in every series; with the
+#: layout drawn per series (``ipmc validate --draw-geometry``) the reference tip's
+#: along error is 0.046 px RMS (-0.11 to +0.05 px over 20 scales), the same in
+#: every displacement of a series.
+END_LOCK_PX2 = 0.0245
+
+
+def end_lock_px(blur_sigma_px: float) -> float:
+    """The tip end's pixel locking along the strip (standard deviation, px).
+
+    A per-frame term of the tip's along-strip u, beside the end model's
+    per-frame part: the reference frame's tip carries it into every displacement.
+    A sharper blur than 0.5 px is taken as 0.5.
+    """
+    return END_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
 
 
 def profile_lock_px(blur_sigma_px: float) -> float:
@@ -1239,8 +1265,9 @@ def measure_full_frame(
     # the tip's tangent); the end model's common offset and the clamp's position are
     # the same in every frame, so they are kept apart: they cancel in displacements
     # and in the tip path.
+    u_end_frame_px = math.hypot(END_FRAME_PX, end_lock_px(parameters.blur_sigma_px))
     tip_cov = (
-        (u_along_mm**2 + (END_FRAME_PX / s) ** 2) * np.outer(tangent, tangent)
+        (u_along_mm**2 + (u_end_frame_px / s) ** 2) * np.outer(tangent, tangent)
         + u_across_mm**2 * np.outer(normal, normal)
         + (reference.u_calibration_px / s) ** 2 * np.eye(2)
     )
@@ -1606,7 +1633,7 @@ def monte_carlo_uncertainties(
     tangent = result.tip_tangent
     u_common = END_COMMON_PX / s
     u_shared = END_SHARED_PX / s
-    u_frame = END_FRAME_PX / s
+    u_frame = math.hypot(END_FRAME_PX, end_lock_px(parameters.blur_sigma_px)) / s
     u_arc_end = ARC_END_MODEL_PX / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s

@@ -36,6 +36,7 @@ from metrology.full import (
     FullReference,
     FullResult,
     TipPath,
+    end_lock_px,
     full_reference,
     measure_full_frame,
     monte_carlo_uncertainties,
@@ -729,6 +730,7 @@ def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float)
             "common_offset": END_COMMON_PX,
             "shared_along_tangent": END_SHARED_PX,
             "per_frame_along_tangent": END_FRAME_PX,
+            "end_lock_along_tangent": end_lock_px(blur_sigma_px),
             "arc_length": ARC_END_MODEL_PX,
         },
         "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
@@ -736,7 +738,8 @@ def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float)
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "
-            "the end model's per-frame part) and across-strip fit uncertainty, at least "
+            "the end model's per-frame part and the end's pixel locking, "
+            "end_lock_along_tangent) and across-strip fit uncertainty, at least "
             "the profiles' pixel locking (tip_across_floor_px); the end model's shared "
             "offset moves every frame's tip along its own tangent alike (in displacements "
             "it is b (t - t(0)); for the tip path it is each tip's own, as the offset "

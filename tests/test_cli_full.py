@@ -92,7 +92,13 @@ def test_full_mode_writes_every_quantity_with_its_uncertainty(capsys, bending_fr
     assert (out / "centerlines.csv").stat().st_size > 0
     record = json.loads((out / "run.json").read_text())
     assert record["scale"]["full"]["parallax_corrected"] is False
-    assert "scale_terms_px_per_mm" in record["uncertainty_budget"]
+    budget = record["uncertainty_budget"]
+    assert "scale_terms_px_per_mm" in budget
+    # The end's pixel locking is listed with the other end terms, for the run's blur.
+    from metrology.full import FullParameters, end_lock_px
+
+    blur = FullParameters().blur_sigma_px
+    assert budget["end_model_px"]["end_lock_along_tangent"] == pytest.approx(end_lock_px(blur))
     assert "curvature.csv" in stdout
 
 

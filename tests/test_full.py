@@ -92,22 +92,27 @@ FULL_LABELS = [
 
 
 #: Quantities whose median U is within 3 median |error| over these 8 series
-#: (2.7-2.9; over 12 series, ``ipmc validate --series 12``, 2.7-2.8).
+#: (theta_tip 2.8, the mean curvature 2.7; over 12 series, ``ipmc validate
+#: --series 12``, 2.7). Tip x (3.0) and the tip path (3.2) were under 3 before the
+#: tip's along-strip u took the end's pixel locking (``full.end_lock_px``), which
+#: the reference tip carries into every displacement of a series: with the
+#: layout drawn per series (``--draw-geometry``) the axial component's coverage
+#: was 0.83 without it.
 HONEST_LABELS = [
-    "tip x (mm)",
     "theta_tip (deg)",
     "mean curvature (1/mm)",
-    "tip path (mm)",
 ]
 
-#: Median U / median |error| the others stay under. Over these 8 series: the
-#: deflection 3.05, the arc length 3.5, the displacement 3.7, tip y 3.9, the chord
-#: angle 4.05, and the axial component 5.3, whose errors are smallest on strips
-#: curled past 90 degrees, where its U, set by the end offsets along both tip
-#: tangents, is largest. The displacement, the deflection and the chord angle carry
-#: the profiles' pixel locking at the ends (``full.profile_lock_px``), which small
-#: bends need (the paper preset's coverage was 0.82-0.89 without it).
-RATIO_GUARD = 6.0
+#: Median U / median |error| the others stay under. Over these 8 series: tip x
+#: 3.0, the tip path 3.2, the deflection 3.5, the arc length 3.5, the displacement
+#: 4.1, tip y 4.25, the chord angle 4.6, and the axial component 6.1, whose errors
+#: are smallest on strips curled past 90 degrees, where its U, set by the end
+#: terms along both tip tangents, is largest (and where, in these scenes, two
+#: biases of the rendered shadow cancel: docs/uncertainty.md). The displacement,
+#: the deflection and the chord angle carry the profiles' pixel locking at the
+#: ends (``full.profile_lock_px``), which small bends need (the paper preset's
+#: coverage was 0.82-0.89 without it).
+RATIO_GUARD = 6.5
 
 
 @pytest.mark.parametrize("label", FULL_LABELS)
@@ -127,7 +132,7 @@ def test_u_is_not_inflated(sweep_validation, label):
 def test_u_of_the_other_quantities_stays_near_honest(sweep_validation, label):
     # Not all at the 3x target here: their errors are shape-dependent biases, small
     # in most frames and larger in a few, while U is as honest as the
-    # others in RMS (error / u has an RMS of 0.65-1.04 over 12 series). A guard
+    # others in RMS (error / u has an RMS of 0.54-0.97 over 12 series). A guard
     # against the budget getting worse.
     assert _quantity(sweep_validation, label).summary()["u_ratio"] <= RATIO_GUARD
 

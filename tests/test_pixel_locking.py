@@ -18,7 +18,13 @@ import pytest
 
 from metrology import full
 from metrology.centerline import extract_centerline
-from metrology.full import FullParameters, full_reference, measure_full_frame, profile_lock_px
+from metrology.full import (
+    FullParameters,
+    end_lock_px,
+    full_reference,
+    measure_full_frame,
+    profile_lock_px,
+)
 from metrology.segmentation import auto_threshold, segment_strip
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
@@ -61,6 +67,46 @@ def test_the_locking_floor_is_the_profile_centres_own_swing(blur_sigma_px):
     assert 0.75 * profile_lock_px(blur_sigma_px) <= swing <= 1.25 * profile_lock_px(blur_sigma_px)
     # And it is a real effect at this blur: over a hundredth of a pixel.
     assert swing > 0.01
+
+
+def _straight_strip_end_error_px(blur_sigma_px: float, phase: float) -> float:
+    """Along-strip error (px) of a noise-free straight strip's tip, its end moved
+    down by ``phase`` of a pixel: the end face lies along the pixel rows."""
+    nominal = make_preset("sweep", n_frames=31, seed=1, dist_coeffs=())
+    spec = dataclasses.replace(
+        nominal,
+        strip_length_mm=nominal.strip_length_mm + phase * nominal.distance_mm / nominal.fx_px,
+        theta_tip_deg=(0.0,),
+        blur_sigma_px=blur_sigma_px,
+        noise_sigma=0.0,
+        shot_noise_gain=0.0,
+        shadow_strength=0.0,
+        dust_count=0,
+        splash_count=0,
+        illumination_variation=0.0,
+    )
+    image, truth = render_frame(spec, 0, background=render_background(spec))
+    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    clamp = (spec.clamp_u_px, -0.5)
+    dark = full._dark_mask(grey, auto_threshold(grey), None)
+    strip = segment_strip(dark, clamp_px=clamp)
+    line = extract_centerline(grey, strip.mask, clamp_px=clamp, blur_sigma_px=blur_sigma_px)
+    return float(line.tip_px[1] - truth.tip_v_px)
+
+
+@pytest.mark.parametrize("blur_sigma_px", [0.7, 1.4])
+def test_the_end_locking_term_is_the_ends_own_swing_where_it_is_largest(blur_sigma_px):
+    # The tip's end read across a pixel's worth of end positions: the swing of
+    # the half-darkness crossing with the grid's phase, largest for an end face
+    # along the pixel rows (a straight reference strip's). The term is that swing
+    # at a blur of 0.7 px and bounds it at 1.4 px (0.035 and 0.011 px measured).
+    errors = np.array([_straight_strip_end_error_px(blur_sigma_px, p) for p in PHASES])
+    swing = float(np.std(errors))
+    term = end_lock_px(blur_sigma_px)
+    assert swing <= 1.25 * term
+    if blur_sigma_px <= 0.7:
+        assert swing >= 0.75 * term
+    assert swing > 0.005  # a real effect: the end's position follows the grid
 
 
 @pytest.fixture(scope="module")
