@@ -40,6 +40,7 @@ import numpy as np
 from metrology.full import FullParameters, full_reference, measure_full_frame
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
+from metrology.validate import sub_pixel_geometry
 
 #: A Gaussian's standard deviation over its median absolute value: the "robust"
 #: figures below estimate a deviation this way, which a few large biases do not
@@ -76,6 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         default="1,3,5,7,9,11,13,15,17,19,21,23,25,27,29,30",
         help="sweep frames (0-30, 10 degrees apart)",
     )
+    parser.add_argument(
+        "--draw-geometry",
+        action="store_true",
+        help="draw each seed's sub-pixel layout (clamp column, strip length) as "
+        "ipmc validate --draw-geometry does, so that the pixel grid's phases at the clamp "
+        "and the reference tip change between seeds",
+    )
     args = parser.parse_args(argv)
     frames = [int(part) for part in args.frames.split(",")]
     clamp_angles = [float(part) for part in args.clamp_angles.split(",")]
@@ -88,6 +96,18 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(1, args.seeds + 1):
         angle = clamp_angles[(seed - 1) % len(clamp_angles)]
         spec = make_preset("sweep", n_frames=31, seed=seed, clamp_angle_deg=angle, check=False)
+        if args.draw_geometry:
+            clamp_shift_px, length_extra_px = sub_pixel_geometry(seed)
+            spec = make_preset(
+                "sweep",
+                n_frames=31,
+                seed=seed,
+                clamp_angle_deg=angle,
+                check=False,
+                clamp_u_px=spec.clamp_u_px + clamp_shift_px,
+                strip_length_mm=spec.strip_length_mm
+                + length_extra_px / spec.scale_px_per_mm_sample_plane,
+            )
         scale = spec.scale_px_per_mm_sample_plane
         background = render_background(spec)
         parameters = FullParameters(
@@ -129,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                 reported[frame, name].append(result.values[f"{name}_u"])
         print(f"seed {seed}/{args.seeds} measured", file=sys.stderr)
     print(
-        f"{args.seeds} noise seeds, clamp angles {args.clamp_angles} deg, true camera model; "
+        f"{args.seeds} noise seeds, clamp angles {args.clamp_angles} deg"
+        f"{', sub-pixel layout drawn per seed' if args.draw_geometry else ''}, true camera model; "
         "error = measured - true"
     )
     print(
