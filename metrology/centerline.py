@@ -963,8 +963,9 @@ def _extend_to_tip(
 
 #: How far the march to the tip may go, in multiples of its first reach (a thickness
 #: plus six blur sigmas plus 4 px past the body's last point), when the end is not
-#: crossed within it: where the skeleton forks into one of the tip's corners, the
-#: body's points may stop a whole thickness shorter than usual.
+#: crossed within it: where thinning erodes the end of a thin strip lying at a
+#: diagonal to the grid, the skeleton, and with it the body's points, may stop a
+#: whole thickness shorter than usual.
 END_MARCH_REACHES = 3
 
 
