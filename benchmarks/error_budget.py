@@ -40,7 +40,7 @@ import numpy as np
 from metrology.full import FullParameters, full_reference, measure_full_frame
 from metrology.synth import make_preset, render_background, render_frame
 from metrology.synth.camera import scene_camera_model
-from metrology.validate import sub_pixel_geometry
+from metrology.validate import with_sub_pixel_geometry
 
 #: A Gaussian's standard deviation over its median absolute value: the "robust"
 #: figures below estimate a deviation this way, which a few large biases do not
@@ -97,17 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         angle = clamp_angles[(seed - 1) % len(clamp_angles)]
         spec = make_preset("sweep", n_frames=31, seed=seed, clamp_angle_deg=angle, check=False)
         if args.draw_geometry:
-            clamp_shift_px, length_extra_px = sub_pixel_geometry(seed)
-            spec = make_preset(
-                "sweep",
-                n_frames=31,
-                seed=seed,
-                clamp_angle_deg=angle,
-                check=False,
-                clamp_u_px=spec.clamp_u_px + clamp_shift_px,
-                strip_length_mm=spec.strip_length_mm
-                + length_extra_px / spec.scale_px_per_mm_sample_plane,
-            )
+            spec = with_sub_pixel_geometry(spec)
         scale = spec.scale_px_per_mm_sample_plane
         background = render_background(spec)
         parameters = FullParameters(

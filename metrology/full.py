@@ -698,6 +698,13 @@ def end_lock_px(blur_sigma_px: float) -> float:
     return END_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
 
 
+def end_frame_px(blur_sigma_px: float) -> float:
+    """The tip's per-frame along-strip model term (px): the end model's per-frame
+    part (:data:`END_FRAME_PX`) and the end's pixel locking (:func:`end_lock_px`)
+    in quadrature, in the first-order budget and the Monte Carlo alike."""
+    return math.hypot(END_FRAME_PX, end_lock_px(blur_sigma_px))
+
+
 def profile_lock_px(blur_sigma_px: float) -> float:
     """The profile centres' pixel locking (standard deviation, px) for a blur sigma.
 
@@ -1265,7 +1272,7 @@ def measure_full_frame(
     # the tip's tangent); the end model's common offset and the clamp's position are
     # the same in every frame, so they are kept apart: they cancel in displacements
     # and in the tip path.
-    u_end_frame_px = math.hypot(END_FRAME_PX, end_lock_px(parameters.blur_sigma_px))
+    u_end_frame_px = end_frame_px(parameters.blur_sigma_px)
     tip_cov = (
         (u_along_mm**2 + (u_end_frame_px / s) ** 2) * np.outer(tangent, tangent)
         + u_across_mm**2 * np.outer(normal, normal)
@@ -1633,7 +1640,7 @@ def monte_carlo_uncertainties(
     tangent = result.tip_tangent
     u_common = END_COMMON_PX / s
     u_shared = END_SHARED_PX / s
-    u_frame = math.hypot(END_FRAME_PX, end_lock_px(parameters.blur_sigma_px)) / s
+    u_frame = end_frame_px(parameters.blur_sigma_px) / s
     u_arc_end = ARC_END_MODEL_PX / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s

@@ -17,6 +17,7 @@ checks, with each series' coverage and ratio listed below the table.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ __all__ = [
     "pool_quantities",
     "run_validation",
     "sub_pixel_geometry",
+    "with_sub_pixel_geometry",
 ]
 
 #: Bands of |theta_tip| (degrees) in the table.
@@ -621,6 +623,29 @@ def sub_pixel_geometry(seed: int) -> tuple[float, float]:
     return float(rng.uniform(-0.5, 0.5)), float(rng.uniform(0.0, 1.0))
 
 
+def with_sub_pixel_geometry(spec: SceneSpec) -> SceneSpec:
+    """``spec`` with the sub-pixel layout :func:`sub_pixel_geometry` draws from its
+    seed: the clamp's column shifted and the strip lengthened.
+
+    Parameters
+    ----------
+    spec : SceneSpec
+        A scene, usually from :func:`metrology.synth.make_preset`.
+
+    Returns
+    -------
+    SceneSpec
+        The same scene but for ``clamp_u_px`` and ``strip_length_mm``, checked as
+        every spec is.
+    """
+    clamp_shift_px, length_extra_px = sub_pixel_geometry(spec.seed)
+    return dataclasses.replace(
+        spec,
+        clamp_u_px=spec.clamp_u_px + clamp_shift_px,
+        strip_length_mm=spec.strip_length_mm + length_extra_px / spec.scale_px_per_mm_sample_plane,
+    )
+
+
 #: The random stream of :func:`sub_pixel_geometry`, apart from the render's own.
 _GEOMETRY_STREAM = 0x6E0
 
@@ -652,15 +677,7 @@ def _validate_series(
 
     spec = make_preset(preset, n_frames=n_frames, scale_px_per_mm=scale_px_per_mm, seed=seed)
     if draw_geometry:
-        clamp_shift_px, length_extra_px = sub_pixel_geometry(seed)
-        spec = make_preset(
-            preset,
-            n_frames=n_frames,
-            scale_px_per_mm=scale_px_per_mm,
-            seed=seed,
-            clamp_u_px=spec.clamp_u_px + clamp_shift_px,
-            strip_length_mm=spec.strip_length_mm + length_extra_px * spec.distance_mm / spec.fx_px,
-        )
+        spec = with_sub_pixel_geometry(spec)
     step(f"render {preset}", spec.n_frames)
     scene = write_scene(spec, folder / "scene", progress=lambda done, total: tick())
     if camera_path is None:

@@ -273,18 +273,24 @@ def test_median_of_bytes_equals_numpy(values):
 # --- skeleton graph and path ----------------------------------------------------------
 
 
+@pytest.mark.parametrize(
+    "reference_graph",
+    [reference.pixel_graph, reference.pixel_graph_by_bisection],
+    ids=["coordinate assembly", "bisection"],
+)
 @given(SEEDS, st.integers(1, 30), st.integers(1, 30), st.floats(0.0, 0.6))
 @settings(max_examples=200, deadline=None)
-def test_pixel_graph_equals_the_coordinate_assembly(seed, height, width, density):
+def test_pixel_graph_equals_its_earlier_versions(reference_graph, seed, height, width, density):
     rng = np.random.default_rng(seed)
     skeleton = rng.random((height, width)) < density
     graph, coordinates = cl._pixel_graph(skeleton)
-    expected, expected_coordinates = reference.pixel_graph(skeleton)
+    expected, expected_coordinates = reference_graph(skeleton)
     assert np.array_equal(coordinates, expected_coordinates)
     assert graph.shape == expected.shape
-    assert np.array_equal(graph.indptr, expected.indptr)
-    assert np.array_equal(graph.indices, expected.indices)
-    assert np.array_equal(graph.data, expected.data)
+    for name in ("indptr", "indices", "data"):
+        got_values, expected_values = getattr(graph, name), getattr(expected, name)
+        assert got_values.dtype == expected_values.dtype
+        assert np.array_equal(got_values, expected_values)
 
 
 def reference_main_path(mask: np.ndarray, start_px: tuple[float, float]) -> np.ndarray:
@@ -418,20 +424,6 @@ def test_a_row_chain_is_the_whole_pixel_graph(seed, height, width):
     along[order[:-1], order[1:]] = steps
     along[order[1:], order[:-1]] = steps
     assert np.array_equal(graph, along)
-
-
-@given(SEEDS, st.integers(1, 30), st.integers(1, 30), st.floats(0.0, 0.6))
-@settings(max_examples=200, deadline=None)
-def test_pixel_graph_equals_the_bisection(seed, height, width, density):
-    rng = np.random.default_rng(seed)
-    skeleton = rng.random((height, width)) < density
-    graph, coordinates = cl._pixel_graph(skeleton)
-    expected, expected_coordinates = reference.pixel_graph_by_bisection(skeleton)
-    assert np.array_equal(coordinates, expected_coordinates)
-    for name in ("indptr", "indices", "data"):
-        got_values, expected_values = getattr(graph, name), getattr(expected, name)
-        assert got_values.dtype == expected_values.dtype
-        assert np.array_equal(got_values, expected_values)
 
 
 # --- resampling, smoothing, tangents --------------------------------------------------

@@ -34,11 +34,18 @@ PHASES = np.arange(8) / 8.0
 CLAMP_U_PX = 725.0
 
 
-def _straight_strip_offset_px(blur_sigma_px: float, phase: float) -> float:
-    """Mean across error (px) of a noise-free straight strip's profile centres."""
+def _noise_free_straight_strip(
+    blur_sigma_px: float, *, clamp_shift_px: float = 0.0, length_extra_px: float = 0.0
+):
+    """A noise-free straight strip hanging from the clamp, rendered and measured:
+    ``(spec, centerline, truth)``. ``clamp_shift_px`` moves the clamp across the
+    pixel grid, ``length_extra_px`` the end along it."""
+    nominal = make_preset("sweep", n_frames=31, seed=1, dist_coeffs=())
     spec = dataclasses.replace(
-        make_preset("sweep", n_frames=31, seed=1, dist_coeffs=()),
-        clamp_u_px=CLAMP_U_PX + phase,
+        nominal,
+        clamp_u_px=CLAMP_U_PX + clamp_shift_px,
+        strip_length_mm=nominal.strip_length_mm
+        + length_extra_px / nominal.scale_px_per_mm_sample_plane,
         theta_tip_deg=(0.0,),
         blur_sigma_px=blur_sigma_px,
         noise_sigma=0.0,
@@ -48,14 +55,20 @@ def _straight_strip_offset_px(blur_sigma_px: float, phase: float) -> float:
         splash_count=0,
         illumination_variation=0.0,
     )
-    image, _ = render_frame(spec, 0, background=render_background(spec))
+    image, truth = render_frame(spec, 0, background=render_background(spec))
     grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    clamp = (CLAMP_U_PX + phase, -0.5)
+    clamp = (spec.clamp_u_px, -0.5)
     dark = full._dark_mask(grey, auto_threshold(grey), None)
     strip = segment_strip(dark, clamp_px=clamp)
     line = extract_centerline(grey, strip.mask, clamp_px=clamp, blur_sigma_px=blur_sigma_px)
+    return spec, line, truth
+
+
+def _straight_strip_offset_px(blur_sigma_px: float, phase: float) -> float:
+    """Mean across error (px) of a noise-free straight strip's profile centres."""
+    spec, line, _ = _noise_free_straight_strip(blur_sigma_px, clamp_shift_px=phase)
     # The body away from both ends; the true centerline is the vertical u = clamp.
-    return float(np.mean(line.points_px[5:-5, 0]) - clamp[0])
+    return float(np.mean(line.points_px[5:-5, 0]) - spec.clamp_u_px)
 
 
 @pytest.mark.parametrize("blur_sigma_px", [0.7, 1.4])
@@ -72,25 +85,7 @@ def test_the_locking_floor_is_the_profile_centres_own_swing(blur_sigma_px):
 def _straight_strip_end_error_px(blur_sigma_px: float, phase: float) -> float:
     """Along-strip error (px) of a noise-free straight strip's tip, its end moved
     down by ``phase`` of a pixel: the end face lies along the pixel rows."""
-    nominal = make_preset("sweep", n_frames=31, seed=1, dist_coeffs=())
-    spec = dataclasses.replace(
-        nominal,
-        strip_length_mm=nominal.strip_length_mm + phase * nominal.distance_mm / nominal.fx_px,
-        theta_tip_deg=(0.0,),
-        blur_sigma_px=blur_sigma_px,
-        noise_sigma=0.0,
-        shot_noise_gain=0.0,
-        shadow_strength=0.0,
-        dust_count=0,
-        splash_count=0,
-        illumination_variation=0.0,
-    )
-    image, truth = render_frame(spec, 0, background=render_background(spec))
-    grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    clamp = (spec.clamp_u_px, -0.5)
-    dark = full._dark_mask(grey, auto_threshold(grey), None)
-    strip = segment_strip(dark, clamp_px=clamp)
-    line = extract_centerline(grey, strip.mask, clamp_px=clamp, blur_sigma_px=blur_sigma_px)
+    _, line, truth = _noise_free_straight_strip(blur_sigma_px, length_extra_px=phase)
     return float(line.tip_px[1] - truth.tip_v_px)
 
 
@@ -99,7 +94,7 @@ def test_the_end_locking_term_is_the_ends_own_swing_where_it_is_largest(blur_sig
     # The tip's end read across a pixel's worth of end positions: the swing of
     # the half-darkness crossing with the grid's phase, largest for an end face
     # along the pixel rows (a straight reference strip's). The term is that swing
-    # at a blur of 0.7 px and bounds it at 1.4 px (0.035 and 0.011 px measured).
+    # at a blur of 0.7 px and bounds it at 1.4 px (0.035 and 0.013 px measured).
     errors = np.array([_straight_strip_end_error_px(blur_sigma_px, p) for p in PHASES])
     swing = float(np.std(errors))
     term = end_lock_px(blur_sigma_px)
