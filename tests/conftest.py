@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-SEED_RAW_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "seed" / "raw-data"
+#: The paper's published raw data (MIT, Eyman Manaf 2022; fixtures/paper-raw-data/LICENSE.txt).
+SEED_RAW_DATA = Path(__file__).resolve().parents[1] / "fixtures" / "paper-raw-data"
 
 
 def drawn_scene(

@@ -153,7 +153,6 @@ def test_bad_sources_through_the_cli(capsys, tmp_path, make, match):
     assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.skipif(not SEED_RAW_DATA.is_dir(), reason=f"no seed data at {SEED_RAW_DATA}")
 def test_compare_prints_the_papers_figures(capsys):
     code, stdout, _ = run(
         capsys,

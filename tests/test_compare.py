@@ -9,12 +9,7 @@ from conftest import SEED_RAW_DATA
 from metrology.compare import compare_files, compare_series, read_series
 from metrology.errors import SeriesError
 
-needs_seed = pytest.mark.skipif(
-    not SEED_RAW_DATA.is_dir(), reason=f"the paper's raw data is not at {SEED_RAW_DATA}"
-)
 
-
-@needs_seed
 @pytest.mark.parametrize(
     ("quantity", "mae", "rmse"),
     [
