@@ -28,6 +28,7 @@ and the scatter of the refined points across it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -969,22 +970,105 @@ def _extend_to_tip(
 END_MARCH_REACHES = 3
 
 
+#: The level of darkness beyond the end (a shadow cast past it) is read from this
+#: many blur sigmas, plus half a pixel, past the first half-darkness crossing on.
+END_PEDESTAL_GAP_SIGMAS = 2.0
+
+#: Fewest steps of the march beyond that gap from which the level is read.
+END_PEDESTAL_MIN_STEPS = 8
+
+
+@dataclass(frozen=True)
+class _MarchColumns:
+    """The march's profile samples: each side's outer ones (its paper), the inner ones
+    (the strip and its blur), and where the inner ones lie between the two sides'
+    outer samples (0 at the left's mean offset, 1 at the right's)."""
+
+    left: slice | np.ndarray
+    right: slice | np.ndarray
+    inner: slice | np.ndarray
+    weights: np.ndarray
+
+
+def _march_columns(offsets: np.ndarray, outer: np.ndarray) -> _MarchColumns:
+    """:class:`_MarchColumns` of ``offsets`` with ``outer`` samples; both sides read
+    all outer samples when one side has none."""
+    left, right = outer & (offsets < 0), outer & (offsets > 0)
+    if not left.any() or not right.any():
+        left = right = outer
+    x_left, x_right = float(offsets[left].mean()), float(offsets[right].mean())
+    inner = ~outer
+    weights = (
+        (offsets[inner] - x_left) / (x_right - x_left)
+        if x_right > x_left
+        else np.zeros(np.count_nonzero(inner))
+    )
+    return _MarchColumns(_columns(left), _columns(right), _columns(inner), weights)
+
+
 def _end_darkness(
-    grey: np.ndarray, curve: _TailCurve, offsets: np.ndarray, outer: np.ndarray, reach: float
+    grey: np.ndarray, curve: _TailCurve, offsets: np.ndarray, columns: _MarchColumns, reach: float
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Steps along the tail's quadratic from 2 px before its anchor to ``reach``
-    beyond it, each profile's integrated darkness across them against its own
-    background (the median of its ``outer`` samples), and whether every profile lies
-    inside the image."""
+    beyond it, each profile's integrated darkness across them, and whether every
+    profile lies inside the image.
+
+    Each profile's darkness is taken against its own paper: each side's level (the
+    median of its outer samples), interpolated linearly across the strip, so that a
+    soft shadow falling on one side of the end is not read as the strip's darkness
+    (or its lack).
+    """
     steps = np.arange(-2.0, reach, 0.25)
     centres = curve.at(steps)
     u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
     v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
     samples = _sample(grey, u, v)
-    background = _row_medians(samples, _columns(outer))
-    darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
+    paper_left, paper_right = _side_medians(samples, columns.left, columns.right)
+    paper = np.subtract(paper_right, paper_left)[:, None] * columns.weights[None, :]
+    paper += paper_left[:, None]
+    darkness = np.clip(paper - samples[:, columns.inner], 0.0, None).sum(axis=1) * 0.25
     height, width = grey.shape[:2]
     return steps, darkness, bool(_profiles_inside(u, v, width, height).all())
+
+
+def _crossing(steps: np.ndarray, darkness: np.ndarray, half: float) -> tuple[int, float] | None:
+    """The first step past the body's last point (step 0) where ``darkness`` falls
+    below ``half``, and the step where it crosses, interpolated; None if nowhere."""
+    below = np.flatnonzero((darkness < half) & (steps > 0))
+    if not below.size:
+        return None
+    k = int(below[0])
+    d0, d1 = darkness[k - 1], darkness[k]
+    fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
+    return k, float(steps[k - 1] + fraction * (steps[k] - steps[k - 1]))
+
+
+def _pedestal(
+    steps: np.ndarray, darkness: np.ndarray, step_end: float, blur_sigma_px: float
+) -> tuple[float, float]:
+    """The darkness the march still reads beyond the end, at ``step_end``, and its
+    noise in units of one step's noise.
+
+    A shadow cast past the end darkens the paper there: the end is halfway between
+    the strip's darkness and that level, not zero. The level is the line through
+    the medians of the two halves of the steps from :data:`END_PEDESTAL_GAP_SIGMAS`
+    blur sigmas past the crossing on (a shadow fades with distance; medians, so a
+    speck does not move it), at the crossing; ``(0, 0)`` with fewer than
+    :data:`END_PEDESTAL_MIN_STEPS` steps there or a level below zero.
+    """
+    far = steps >= step_end + END_PEDESTAL_GAP_SIGMAS * blur_sigma_px + 0.5
+    n_far = int(np.count_nonzero(far))
+    if n_far < END_PEDESTAL_MIN_STEPS:
+        return 0.0, 0.0
+    far_steps, far_darkness = steps[far], darkness[far]
+    half = n_far // 2
+    s_near, s_far = float(np.median(far_steps[:half])), float(np.median(far_steps[half:]))
+    d_near, d_far = float(np.median(far_darkness[:half])), float(np.median(far_darkness[half:]))
+    lever = (s_near - step_end) / (s_far - s_near)
+    level = d_near + (d_near - d_far) * lever
+    if level <= 0:
+        return 0.0, 0.0
+    return level, math.hypot(1.0 + lever, lever)
 
 
 def _find_tip(
@@ -998,18 +1082,23 @@ def _find_tip(
 ) -> tuple[np.ndarray, float]:
     """March past the body's last point to the half-darkness end; return it and its u.
 
-    Each profile across the march takes its own background, the median of its
-    outer samples: a single level for the whole strip would read an illumination
-    gradient or a shadow at the end as darkness (or its lack), and move the end.
-    ``curve`` is :func:`_tail_curve` of ``points`` and ``thickness`` when already
-    computed. The backgrounds are :func:`_row_medians` (numpy's medians, one sort).
+    Each profile across the march takes its own paper level (:func:`_end_darkness`):
+    a single level for the whole strip would read an illumination gradient or a
+    shadow at the end as darkness (or its lack), and move the end. The end is where
+    the darkness falls halfway from the body's (the median over the steps before the
+    body's last point) to the level beyond the end (:func:`_pedestal`). ``curve`` is
+    :func:`_tail_curve` of ``points`` and ``thickness`` when already computed. The
+    paper levels are :func:`_side_medians` (numpy's medians, one sort).
     """
     if curve is None:
         curve = _tail_curve(points, thickness)
     reach = thickness + 6.0 * blur_sigma_px + 4.0
-    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    columns = _march_columns(
+        offsets, np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    )
+    found = None
     for march in range(1, END_MARCH_REACHES + 1):
-        steps, darkness, inside = _end_darkness(grey, curve, offsets, outer, march * reach)
+        steps, darkness, inside = _end_darkness(grey, curve, offsets, columns, march * reach)
         if march > 1 and not inside:
             # Past the image's edge the samples repeat its border: no end to read.
             steps = steps[steps < reach]
@@ -1018,21 +1107,24 @@ def _find_tip(
         plateau = float(np.median(body)) if body.size else float(darkness.max())
         if plateau <= 0:
             return curve.anchor.copy(), float(thickness)
-        half = 0.5 * plateau
-        below = np.flatnonzero((darkness < half) & (steps > 0))
-        if below.size:
+        found = _crossing(steps, darkness, 0.5 * plateau)
+        if found is not None:
             break
-    if not below.size:
+    if found is None:
         # No end within the longest march (or within the image): the first march's
         # last step, with a thickness for its u.
         return curve.at(np.array([steps[steps < reach][-1]]))[0], float(thickness)
-    k = int(below[0])
-    d0, d1 = darkness[k - 1], darkness[k]
-    fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
-    step_end = steps[k - 1] + fraction * (steps[k] - steps[k - 1])
+    level, level_noise = _pedestal(steps, darkness, found[1], blur_sigma_px)
+    if 0 < level < 0.5 * plateau:
+        found = _crossing(steps, darkness, 0.5 * (plateau + level)) or found
+    else:
+        level_noise = 0.0
+    k, step_end = found
     tip = curve.at(np.array([step_end]))[0]
-    # Uncertainty along: noise of the integrated darkness over the slope at the crossing.
-    slope = abs(d0 - d1) / (steps[k] - steps[k - 1])
+    # Uncertainty along: noise of the integrated darkness (and of half the level
+    # beyond the end) over the slope at the crossing.
+    slope = abs(darkness[k - 1] - darkness[k]) / (steps[k] - steps[k - 1])
     noise = float(np.std(np.diff(body)) / np.sqrt(2.0)) if body.size > 2 else 0.0
+    noise *= math.hypot(1.0, 0.5 * level_noise)
     u_tip = noise / slope if slope > 0 else float(thickness)
     return tip, float(max(u_tip, 0.005))

@@ -636,33 +636,35 @@ def _refine_clamp(
 #: shorter: END_SHARED_PX. It does not cancel: in a displacement it is
 #: ``b (t - t(0))``, and along the tip path it adds up over every turn of the
 #: trajectory. The rest varies with the strip's shape, along the tip tangent:
-#: END_FRAME_PX. Each is the larger of the error budget's two figures, for a strip
-#: clamped vertical (all 30 bent frames of the sweep) and over clamp angles from -6
-#: to 6 degrees (16 of them): common offset 0.012 and 0.009 px; shared offset 0.036
-#: and 0.039 px RMS, +0.034 and +0.037 on average; per-frame part 0.032 and 0.021
-#: px RMS.
-END_COMMON_PX = 0.012
-END_SHARED_PX = 0.04
-END_FRAME_PX = 0.033
+#: END_FRAME_PX. Each is the largest of the error budget's three figures: a strip
+#: clamped vertical (all 30 bent frames of the sweep, 12 seeds), the same with each
+#: seed's sub-pixel layout drawn (``--draw-geometry``) and over clamp angles from -6
+#: to 6 degrees (16 frames): common offset 0.006, 0.008 and 0.008 px; shared offset
+#: 0.015, 0.018 and 0.014 px RMS (+0.012, +0.014 and +0.011 on average); per-frame
+#: part 0.017, 0.017 and 0.011 px RMS. (Before the end was read against the level
+#: beyond it and each side's own paper, the rendered shadow cast past the end made
+#: them 0.012, 0.04 and 0.033 px.)
+END_COMMON_PX = 0.008
+END_SHARED_PX = 0.018
+END_FRAME_PX = 0.018
 END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
 #: The arc length's end-model term, px: the along-strip error of the tip and the
 #: fit's shortening of tightly curled strips, as the arc length's own bias measures
-#: them against rendered truth (``benchmarks.error_budget``, all 30 bent sweep
-#: frames): 0.038 px RMS clamped vertical (-0.05 to +0.10 px), 0.030 over clamp
-#: angles. The larger is taken. It is less than the tip's along-strip end terms
-#: (0.052 px together): part of the tip's outward offset is taken back by the fit's
-#: shortening.
-ARC_END_MODEL_PX = 0.038
+#: them against rendered truth (``benchmarks.error_budget``, the three runs of the
+#: end model's terms): 0.019 px RMS clamped vertical (-0.05 to +0.03 px), 0.019 with
+#: the layout drawn, 0.014 over clamp angles. The largest is taken.
+ARC_END_MODEL_PX = 0.019
 
 
 #: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
 #: centerline points' small shape-dependent biases (hundredths of a pixel), which
 #: the residual scatter behind the fit's own u does not show. Against rendered truth
-#: (``benchmarks.error_budget``, the "missing" figure) the fit's own u covers the
-#: error of a strip clamped 3 or 6 degrees off vertical; clamped vertical, where the
-#: pixel grid's phase drifts slowly along the root, 1.2e-3 rad is missing.
-END_TANGENT_MODEL_RAD = 1.2e-3
+#: (``benchmarks.error_budget``, the "missing" figure, which is beyond this term)
+#: the fit's own u covers the error of a strip clamped 3 or 6 degrees off vertical;
+#: clamped vertical, where the pixel grid's phase drifts slowly along the root,
+#: 1.32e-3 rad is missing in all, 1.36e-3 with the layout drawn per seed.
+END_TANGENT_MODEL_RAD = 1.36e-3
 
 #: Pixel locking of the profile centres, px^2: a straight strip's centres are off
 #: by an amount that swings with where its edges fall on the pixel grid, with a
@@ -737,13 +739,14 @@ AXIS_MIN_STRETCH_KNOTS = 2.0
 #: splits the displacement into (a bias the same for a whole series). Against
 #: rendered truth (``benchmarks.error_budget``) the parabola's tangent of a strip
 #: clamped vertical is off the true vertical by 2.1e-4 rad in every seed (scatter
-#: 1e-5), but the components see less. An axis error turns both components alike
-#: (axial by +delta x deflection, the deflection by -delta x axial), so the turn is
-#: fitted to both at once: +7.5e-5 rad clamped vertical and -4.5e-5 rad over clamp
-#: angles of -6 to 6 degrees; the larger is taken. (Fitted to one component at a
-#: time, biases that project onto only that one give -2.2e-5 and +1.3e-4, -1.2e-4
-#: and -1.2e-5 rad: they disagree, so they are not an axis error.)
-AXIS_MODEL_RAD = 7.5e-5
+#: 1e-5; 1.3e-4 with the sub-pixel layout drawn per seed), but the components see
+#: less. An axis error turns both components alike (axial by +delta x deflection,
+#: the deflection by -delta x axial), so the turn is fitted to both at once: +9.1e-5
+#: rad clamped vertical, +1.2e-4 with the layout drawn and -2.8e-5 over clamp angles
+#: of -6 to 6 degrees; the largest is taken. (Fitted to one component at a time,
+#: biases that project onto only that one give figures that disagree, so they are
+#: not an axis error.)
+AXIS_MODEL_RAD = 1.2e-4
 
 
 @dataclass(frozen=True)

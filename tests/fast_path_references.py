@@ -1039,14 +1039,32 @@ def find_tip(
 
     March past the body's last point to the half-darkness end; return it and its u.
 
-    Each profile across the march takes its own background, the median of its
-    outer samples: a single level for the whole strip would read an illumination
-    gradient or a shadow at the end as darkness (or its lack), and move the end.
+    Each profile across the march takes its own paper level: each side's median of
+    its outer samples, interpolated linearly across the strip. The end is halfway
+    between the body's darkness and the level beyond the end (a line through the
+    medians of the two halves of the steps from two blur sigmas and half a pixel
+    past the first crossing on, at that crossing; none below eight such steps).
     """
     curve = cl._tail_curve(points, thickness)
     reach = thickness + 6.0 * blur_sigma_px + 4.0
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
+    left, right = outer & (offsets < 0), outer & (offsets > 0)
+    if not left.any() or not right.any():
+        left = right = outer
+    x_left, x_right = offsets[left].mean(), offsets[right].mean()
+    weights = (offsets[~outer] - x_left) / (x_right - x_left) if x_right > x_left else 0.0
+
+    def first_crossing(steps, darkness, half):
+        below = np.flatnonzero((darkness < half) & (steps > 0))
+        if not below.size:
+            return None
+        k = int(below[0])
+        d0, d1 = darkness[k - 1], darkness[k]
+        fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
+        return k, steps[k - 1] + fraction * (steps[k] - steps[k - 1])
+
     # The march goes on, a reach at a time, while it has not crossed the end.
+    found = None
     for march in range(1, cl.END_MARCH_REACHES + 1):
         steps = np.arange(-2.0, march * reach, 0.25)
         centres = curve.at(steps)
@@ -1056,27 +1074,39 @@ def find_tip(
             steps = steps[steps < reach]
             break
         samples = sample_with_sample_inside(grey, u, v)
-        background = np.median(samples[:, outer], axis=1)
-        darkness = np.clip(background[:, None] - samples[:, ~outer], 0.0, None).sum(axis=1)
-        darkness *= 0.25
+        paper_left = np.median(samples[:, left], axis=1)
+        paper_right = np.median(samples[:, right], axis=1)
+        paper = paper_left[:, None] + (paper_right - paper_left)[:, None] * weights
+        darkness = np.clip(paper - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
         body = darkness[steps <= 0.0]
         plateau = float(np.median(body)) if body.size else float(darkness.max())
         if plateau <= 0:
             return curve.anchor.copy(), float(thickness)
-        half = 0.5 * plateau
-        below = np.flatnonzero((darkness < half) & (steps > 0))
-        if below.size:
+        found = first_crossing(steps, darkness, 0.5 * plateau)
+        if found is not None:
             break
-    if not below.size:
+    if found is None:
         return curve.at(np.array([steps[steps < reach][-1]]))[0], float(thickness)
-    k = int(below[0])
-    d0, d1 = darkness[k - 1], darkness[k]
-    fraction = (d0 - half) / (d0 - d1) if d0 != d1 else 0.5
-    step_end = steps[k - 1] + fraction * (steps[k] - steps[k - 1])
+    far = steps >= found[1] + 2.0 * blur_sigma_px + 0.5
+    level, level_noise = 0.0, 0.0
+    if np.count_nonzero(far) >= 8:
+        half = np.count_nonzero(far) // 2
+        s_near, s_far = np.median(steps[far][:half]), np.median(steps[far][half:])
+        d_near, d_far = np.median(darkness[far][:half]), np.median(darkness[far][half:])
+        lever = (s_near - found[1]) / (s_far - s_near)
+        level = d_near + (d_near - d_far) * lever
+        level_noise = math.hypot(1.0 + lever, lever)
+    if 0 < level < 0.5 * plateau:
+        found = first_crossing(steps, darkness, 0.5 * (plateau + level)) or found
+    else:
+        level_noise = 0.0
+    k, step_end = found
     tip = curve.at(np.array([step_end]))[0]
-    # Uncertainty along: noise of the integrated darkness over the slope at the crossing.
-    slope = abs(d0 - d1) / (steps[k] - steps[k - 1])
+    # Uncertainty along: noise of the integrated darkness (and of half the level
+    # beyond the end) over the slope at the crossing.
+    slope = abs(darkness[k - 1] - darkness[k]) / (steps[k] - steps[k - 1])
     noise = float(np.std(np.diff(body)) / np.sqrt(2.0)) if body.size > 2 else 0.0
+    noise *= math.hypot(1.0, 0.5 * level_noise)
     u_tip = noise / slope if slope > 0 else float(thickness)
     return tip, float(max(u_tip, 0.005))
 

@@ -360,16 +360,18 @@ def test_rendered_thickness_and_background(measured: tuple[SceneSpec, list]) -> 
 def test_rendered_tip_uncertainty_covers_the_error(measured: tuple[SceneSpec, list]) -> None:
     # The tip's along-strip budget in full mode is the crossing's noise (a floor of
     # 0.005 px here: it underestimates, the darkness samples 0.25 px apart being
-    # correlated) combined with the end-model term, which carries the error.
-    from metrology.full import END_MODEL_PX
+    # correlated) combined with the end model's terms and the end's pixel locking,
+    # which carry the error.
+    from metrology.full import END_COMMON_PX, END_SHARED_PX, end_frame_px
 
-    _, frames = measured
+    spec, frames = measured
+    model_px = math.hypot(END_COMMON_PX, END_SHARED_PX, end_frame_px(spec.blur_sigma_px))
     errors, reported = [], []
     for truth, _, _, line in frames:
         phi = truth.centerline.phi_rad[-1]
         tangent = np.array([math.sin(phi), math.cos(phi)])
         errors.append(float((line.tip_px - [truth.tip_u_px, truth.tip_v_px]) @ tangent))
-        reported.append(math.hypot(line.u_tip_along_px, END_MODEL_PX))
+        reported.append(math.hypot(line.u_tip_along_px, model_px))
     # The RMS error over the frames within 1.5 u: 7 frames give the RMS to about 27%,
     # so an honest u passes and one too small by half fails.
     assert np.sqrt(np.mean(np.square(errors))) < 1.5 * np.mean(reported)

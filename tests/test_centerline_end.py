@@ -10,32 +10,53 @@ import pytest
 from scipy import ndimage
 
 from metrology.centerline import END_MARGIN_THICKNESSES, extract_centerline
+from metrology.full import end_frame_px
 
 BACKGROUND, STRIP = 220.0, 55.0
 
 
 def _strip_image(
-    *, length_px: float, width_px: float, phi_deg: float, light_slope: float
+    *,
+    length_px: float,
+    width_px: float,
+    phi_deg: float,
+    light_slope: float,
+    clamp_u_px: float = 40.3,
+    shadow_px: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A straight blurred strip hanging from (40.3, -0.5) under light that dims along it.
+    """A straight blurred strip hanging from (clamp_u_px, -0.5) under light that dims
+    along it, with a soft shadow on the paper.
 
     Returns the grey image, the clamp, the unit direction and the true tip. The light
     falls by ``light_slope`` of its level per pixel along the strip (a lamp above the
     clamp), multiplying paper and strip alike, as a real illumination gradient does.
+    ``shadow_px`` is the shadow's offset from the strip (along it, across it
+    towards image right): the strip's outline, blurred by 4 px, darkening the paper
+    by 35 % at its core (the renderer's shadows are at most 40 %).
     """
     height, width = 90, 90
-    clamp = np.array([40.3, -0.5])
+    clamp = np.array([clamp_u_px, -0.5])
     phi = math.radians(phi_deg)
     direction = np.array([math.sin(phi), math.cos(phi)])
+    normal = np.array([direction[1], -direction[0]])
     sub = (np.arange(8) + 0.5) / 8 - 0.5
     v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    du = u[:, :, None, None] + sub[None, None, None, :] - clamp[0]
-    dv = v[:, :, None, None] + sub[None, None, :, None] - clamp[1]
-    along = du * direction[0] + dv * direction[1]
-    across = du * direction[1] - dv * direction[0]
-    inside = (along >= -10.0) & (along <= length_px) & (np.abs(across) <= 0.5 * width_px)
-    coverage = inside.mean(axis=(2, 3))
-    grey = BACKGROUND - (BACKGROUND - STRIP) * coverage
+
+    def coverage_at(origin: np.ndarray) -> np.ndarray:
+        du = u[:, :, None, None] + sub[None, None, None, :] - origin[0]
+        dv = v[:, :, None, None] + sub[None, None, :, None] - origin[1]
+        along = du * direction[0] + dv * direction[1]
+        across = du * direction[1] - dv * direction[0]
+        inside = (along >= -10.0) & (along <= length_px) & (np.abs(across) <= 0.5 * width_px)
+        return inside.mean(axis=(2, 3))
+
+    coverage = coverage_at(clamp)
+    paper = np.full(coverage.shape, BACKGROUND)
+    if shadow_px is not None:
+        offset = shadow_px[0] * direction + shadow_px[1] * normal
+        shadow = ndimage.gaussian_filter(coverage_at(clamp + offset), 4.0, mode="nearest")
+        paper *= 1.0 - 0.35 * shadow
+    grey = paper - (paper - STRIP) * coverage
     grey = ndimage.gaussian_filter(grey, 1.0, mode="nearest")
     light = 1.0 - light_slope * ((u - clamp[0]) * direction[0] + (v - clamp[1]) * direction[1])
     return grey * light, clamp, direction, clamp + length_px * direction
@@ -58,6 +79,28 @@ def test_tip_is_the_true_end_under_light_that_dims_towards_it(light_slope, phi_d
     line = extract_centerline(grey, _mask(grey), clamp_px=tuple(clamp), blur_sigma_px=1.0)
     error = line.tip_px - tip
     assert abs(error @ direction) < 0.05
+
+
+@pytest.mark.parametrize("shadow_px", [(5.0, 0.0), (5.0, 4.0), (-3.0, 4.0), (0.0, 6.0)])
+@pytest.mark.parametrize("phi_deg", [0.0, 20.0])
+def test_tip_is_the_true_end_under_a_soft_shadow(shadow_px, phi_deg):
+    # A shadow cast past the end darkens the paper there: read as the strip's
+    # darkness, it moved the end out by 0.20 px (cast straight past it), and a
+    # shadow on one side ending before the tip moved it by 0.12 px. The end is now
+    # halfway to the level beyond it, against each side's own paper: within the U
+    # (k = 2) of the budget's per-frame end terms at this blur, at every sub-pixel
+    # position of the strip.
+    for clamp_u in (40.0, 40.25, 40.5, 40.75):
+        grey, clamp, direction, tip = _strip_image(
+            length_px=55.0,
+            width_px=4.0,
+            phi_deg=phi_deg,
+            light_slope=0.0,
+            clamp_u_px=clamp_u,
+            shadow_px=shadow_px,
+        )
+        line = extract_centerline(grey, _mask(grey), clamp_px=tuple(clamp), blur_sigma_px=1.0)
+        assert abs((line.tip_px - tip) @ direction) < 2.0 * end_frame_px(1.0)
 
 
 @pytest.mark.parametrize("phi_deg", [0.0, 11.0, 35.0])
