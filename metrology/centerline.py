@@ -600,83 +600,61 @@ def _row_medians(values: np.ndarray, columns: slice | np.ndarray) -> np.ndarray:
 def _profile_centres(
     profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Centre of each across-strip grey profile: the midpoint of its two half-level edges.
+    """Centre of each across-strip grey profile: the centroid of its darkness.
 
-    Each side's background level is the median of that side's outer samples, so a
-    soft shadow or an illumination gradient on one side moves neither edge: each
-    edge is where the profile crosses halfway between the strip's darkest level and
-    that side's own background.
+    Each side's paper level is the median of that side's outer samples (beyond half
+    a thickness, two blur sigmas and half a pixel), and the paper under the strip is
+    taken as the line between the two sides' levels, so that a soft shadow or an
+    illumination gradient on one side does not move the centre. The darkness is the
+    paper less the profile, clipped at zero, over the samples between the outer
+    ones; the centre is its first moment. A first moment of a blurred, pixel-
+    integrated line hardly depends on where the line falls on the pixel grid (its
+    error is the line's spectrum at the sampling frequency, about
+    ``exp(-2 pi^2 sigma^2)`` for a blur sigma in pixels: 6e-5 at 0.7 px), where
+    the midpoint of two half-level edges swung by 0.026 px (sd) at that blur.
 
-    Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
-    found. The numbers of the first version (``tests/fast_path_references.py``),
-    with the columns each step can use cut out as views, found once per sampling
-    grid (:func:`_profile_columns`), both sides' medians from one sort when they
-    have as many samples, and both edges' crossings interpolated together: the
-    same operations on each number, in fewer calls (a frame's profile loops and its
-    tip's few profiles are mostly the calls' own cost).
+    Returns the centre offsets ``(P,)`` and a mask of profiles with darkness whose
+    darkest sample is darker than both sides' paper. The columns each step uses
+    are found once per sampling grid (:func:`_profile_columns`); both sides'
+    medians come from one sort when they have as many samples.
     """
-    n_profiles, n_samples = profiles.shape
-    left_columns, right_columns, inner_columns, inner_index = _profile_columns(
-        offsets, thickness, blur_sigma_px
-    )
-    background_left, background_right = _side_medians(profiles, left_columns, right_columns)
-    if isinstance(inner_columns, slice):
-        lowest = np.argmin(profiles[:, inner_columns], axis=1)
-        lowest += inner_columns.start
-    else:
-        lowest = inner_index[np.argmin(profiles[:, inner_columns], axis=1)]
-    rows = np.arange(n_profiles)
-    level = profiles[rows, lowest]
-    half_left = 0.5 * (background_left + level)
-    half_right = 0.5 * (background_right + level)
-    # Left edge: the last sample left of the minimum that is at or above half level;
-    # no minimum lies right of the last inner sample, so only the columns before it
-    # can hold one. The columns are compared from ``split - 1`` down, so that the
-    # last one is the first ``argmax`` finds in a contiguous array (not in a
-    # reversed view of one).
-    split = max(int(lowest.max()), 1)
-    above_left = profiles[:, split - 1 :: -1] >= half_left[:, None]
-    above_left &= np.arange(split - 1, -1, -1) < lowest[:, None]
-    first = np.argmax(above_left, axis=1)
-    has_left = above_left[rows, first]  # argmax gives the first column when none is
-    # Right edge: the first sample right of the minimum at or above half level.
-    split_right = min(int(lowest.min()) + 1, n_samples - 1)
-    above_right = profiles[:, split_right:] >= half_right[:, None]
-    above_right &= np.arange(split_right, n_samples) > lowest[:, None]
-    k_right = np.argmax(above_right, axis=1)
-    has_right = above_right[rows, k_right]
-    # Both edges at once: the outer and inner samples of the left edges, then of the
-    # right ones (a missing edge is read at the end sample, as before).
-    k_outer = np.empty(2 * n_profiles, dtype=np.intp)
-    k_left, k_right_outer = k_outer[:n_profiles], k_outer[n_profiles:]
-    np.subtract(split - 1, first, out=k_left)
-    k_left *= has_left
-    np.add(k_right, split_right, out=k_right_outer)
-    k_right_outer[~has_right] = n_samples - 1
-    k_inner = np.empty_like(k_outer)
-    np.add(k_left, 1, out=k_inner[:n_profiles])
-    np.minimum(k_inner[:n_profiles], n_samples - 1, out=k_inner[:n_profiles])
-    np.subtract(k_right_outer, 1, out=k_inner[n_profiles:])
-    np.maximum(k_inner[n_profiles:], 0, out=k_inner[n_profiles:])
-    both_rows = np.concatenate((rows, rows))
-    half = np.concatenate((half_left, half_right))
-    step = offsets[1] - offsets[0]
-    a, b = profiles[both_rows, k_outer], profiles[both_rows, k_inner]
+    columns = _profile_columns(offsets, thickness, blur_sigma_px)
+    paper_left, paper_right = _side_medians(profiles, columns.left, columns.right)
+    window = profiles[:, columns.window]
+    darkness = np.subtract(paper_right, paper_left)[:, None] * columns.weights[None, :]
+    darkness += paper_left[:, None]
+    darkness -= window
+    np.clip(darkness, 0.0, None, out=darkness)
+    total = darkness.sum(axis=1)
+    moment = darkness @ columns.window_offsets
+    contrast = np.minimum(paper_left, paper_right) - window.min(axis=1)
+    good = (total > 0) & (contrast > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        fraction = np.where(a != b, (a - half) / (a - b), 0.5)
-    edges = offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
-    contrast = np.minimum(background_left, background_right) - level
-    good = has_left & has_right & (contrast > 0)
-    centre = np.where(good, 0.5 * (edges[:n_profiles] + edges[n_profiles:]), 0.0)
-    return centre, good
+        centre = np.where(good, moment / np.where(good, total, 1.0), 0.0)
+    good &= np.isfinite(centre)
+    return np.where(good, centre, 0.0), good
+
+
+@dataclass(frozen=True)
+class _ProfileColumns:
+    """The columns of :func:`_profile_centres`'s profiles: each side's outer samples
+    (:func:`_columns`), the samples between them (the strip and its blur), their
+    offsets, and where they lie between the two sides' mean outer offsets (0 at the
+    left's, 1 at the right's)."""
+
+    left: slice | np.ndarray
+    right: slice | np.ndarray
+    window: slice | np.ndarray
+    window_offsets: np.ndarray
+    weights: np.ndarray
 
 
 def _profile_columns(
     offsets: np.ndarray, thickness: float, blur_sigma_px: float
-) -> tuple[slice | np.ndarray, slice | np.ndarray, slice | np.ndarray, np.ndarray]:
-    """The columns of :func:`_profile_centres`'s profiles (:func:`_columns`): each
-    side's outer samples, the inner ones, and the inner ones' indices; the same for
-    every call on a grid (the profile loop's, the tip's), so kept."""
+) -> _ProfileColumns:
+    """:class:`_ProfileColumns` of a sampling grid; the same for every call on a grid
+    (the profile loop's, the tip's), so kept. Where a side has no outer samples, its
+    two outermost samples stand for them."""
     key = (offsets.tobytes(), offsets.dtype.str, thickness, type(thickness))
     key += (blur_sigma_px, type(blur_sigma_px))
     found = _PROFILE_COLUMNS.get(key)
@@ -686,10 +664,21 @@ def _profile_columns(
         right_outer = outer & (offsets > 0)
         if not left_outer.any() or not right_outer.any():
             left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
-        inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
-        inner_index = np.flatnonzero(inner)
-        found = (_columns(left_outer), _columns(right_outer), _columns(inner), inner_index)
-        for columns in found:
+        x_left = float(offsets[left_outer].mean())
+        x_right = float(offsets[right_outer].mean())
+        window = (offsets > offsets[left_outer].max()) & (offsets < offsets[right_outer].min())
+        window_offsets = np.ascontiguousarray(offsets[window], dtype=float)
+        weights = (
+            (window_offsets - x_left) / (x_right - x_left)
+            if x_right > x_left
+            else np.zeros_like(window_offsets)
+        )
+        for array in (window_offsets, weights):
+            array.setflags(write=False)
+        found = _ProfileColumns(
+            _columns(left_outer), _columns(right_outer), _columns(window), window_offsets, weights
+        )
+        for columns in (found.left, found.right, found.window):
             if isinstance(columns, np.ndarray):
                 columns.setflags(write=False)
         if len(_PROFILE_COLUMNS) >= 64:
@@ -699,7 +688,7 @@ def _profile_columns(
 
 
 #: :func:`_profile_columns`'s grids, by their offsets, thickness and blur.
-_PROFILE_COLUMNS: dict[tuple[object, ...], tuple[slice | np.ndarray, ...]] = {}
+_PROFILE_COLUMNS: dict[tuple[object, ...], _ProfileColumns] = {}
 
 
 def _side_medians(

@@ -639,40 +639,48 @@ def _refine_clamp(
 #: END_FRAME_PX. Each is the largest of the error budget's three figures: a strip
 #: clamped vertical (all 30 bent frames of the sweep, 12 seeds), the same with each
 #: seed's sub-pixel layout drawn (``--draw-geometry``) and over clamp angles from -6
-#: to 6 degrees (16 frames): common offset 0.006, 0.008 and 0.008 px; shared offset
-#: 0.015, 0.018 and 0.014 px RMS (+0.012, +0.014 and +0.011 on average); per-frame
-#: part 0.017, 0.017 and 0.011 px RMS. (Before the end was read against the level
-#: beyond it and each side's own paper, the rendered shadow cast past the end made
-#: them 0.012, 0.04 and 0.033 px.)
-END_COMMON_PX = 0.008
-END_SHARED_PX = 0.018
+#: to 6 degrees (16 frames): common offset 0.010, 0.003 and 0.009 px; shared offset
+#: 0.015, 0.013 and 0.014 px RMS (+0.012, +0.007 and +0.012 on average); per-frame
+#: part 0.017, 0.010 and 0.011 px RMS. (Before the end was read against the level
+#: beyond it and each side's own paper, and the profile centres were the midpoints
+#: of half-level edges, the rendered shadow cast past the end made them 0.012, 0.04
+#: and 0.033 px.)
+END_COMMON_PX = 0.010
+END_SHARED_PX = 0.015
 END_FRAME_PX = 0.018
 END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
 #: The arc length's end-model term, px: the along-strip error of the tip and the
 #: fit's shortening of tightly curled strips, as the arc length's own bias measures
 #: them against rendered truth (``benchmarks.error_budget``, the three runs of the
-#: end model's terms): 0.019 px RMS clamped vertical (-0.05 to +0.03 px), 0.019 with
-#: the layout drawn, 0.014 over clamp angles. The largest is taken.
-ARC_END_MODEL_PX = 0.019
+#: end model's terms): 0.016 px RMS clamped vertical (-0.04 to +0.03 px), 0.015 with
+#: the layout drawn, 0.012 over clamp angles. The largest, rounded up, is taken. The
+#: end's pixel locking comes on top (:func:`arc_end_px`).
+ARC_END_MODEL_PX = 0.017
 
 
 #: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
 #: centerline points' small shape-dependent biases (hundredths of a pixel), which
 #: the residual scatter behind the fit's own u does not show. Against rendered truth
-#: (``benchmarks.error_budget``, the "missing" figure, which is beyond this term)
-#: the fit's own u covers the error of a strip clamped 3 or 6 degrees off vertical;
-#: clamped vertical, where the pixel grid's phase drifts slowly along the root,
-#: 1.32e-3 rad is missing in all, 1.36e-3 with the layout drawn per seed.
-END_TANGENT_MODEL_RAD = 1.36e-3
+#: (``benchmarks.error_budget``: theta's RMS error against the RMS of the fit's own
+#: u, over all 30 bent sweep frames and 12 seeds) 5.0e-4 rad is missing clamped
+#: vertical, 8.4e-4 with the sub-pixel layout drawn per seed, nothing over clamp
+#: angles of -6 to 6 degrees. What is missing is heavy-tailed (a few tightly curled
+#: shapes whose tip tangent runs near a pixel axis): 8.4e-4, right in RMS with the
+#: layout drawn, makes theta's median U 3.3 times its median |error| there (the
+#: issue's aim is at most 3); 5.0e-4 makes it 3.0, with 95 % of the errors within U.
+END_TANGENT_MODEL_RAD = 5.0e-4
 
-#: Pixel locking of the profile centres, px^2: a straight strip's centres are off
-#: by an amount that swings with where its edges fall on the pixel grid, with a
-#: standard deviation over sub-pixel positions of about this over the blur sigma
-#: (rendered, noise-free, clamped vertical: 0.038, 0.026, 0.021 and 0.014 px for a
-#: blur of 0.5, 0.7, 1.0 and 1.4 px). A strip along the grid has one phase over
-#: its whole length, so the fit's residuals do not show it.
-PROFILE_LOCK_PX2 = 0.018
+#: Pixel locking of the profile centres, px: a straight strip's centres are off
+#: by an amount that swings with where its edges fall on the pixel grid. Rendered
+#: noise-free, clamped vertical at eight sub-pixel positions, the standard deviation
+#: of the darkness centroids is 0.0165, 0.0150, 0.0143 and 0.0133 px for a blur of
+#: 0.5, 0.7, 1.0 and 1.4 px (the half-level edges' midpoints swung by 0.038 to
+#: 0.014 px); the largest is taken at every blur. A strip along the grid has one
+#: phase over its whole length, so the fit's residuals do not show it: the tip's
+#: across-strip u is at least this, where the strip's end lies along the grid and
+#: the fit's u (from the points' scatter) misses it.
+PROFILE_LOCK_PX = 0.0165
 
 
 #: Pixel locking of the tip's end, px^2: the half-darkness crossing of an end face
@@ -707,14 +715,12 @@ def end_frame_px(blur_sigma_px: float) -> float:
     return math.hypot(END_FRAME_PX, end_lock_px(blur_sigma_px))
 
 
-def profile_lock_px(blur_sigma_px: float) -> float:
-    """The profile centres' pixel locking (standard deviation, px) for a blur sigma.
-
-    The floor of the tip's across-strip u: where the strip's end lies along the
-    pixel grid, the fit's u (from the points' scatter) misses it. A sharper blur
-    than 0.5 px is taken as 0.5.
-    """
-    return PROFILE_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
+def arc_end_px(blur_sigma_px: float) -> float:
+    """The arc length's end term (px): the end model's bias of the arc length
+    (:data:`ARC_END_MODEL_PX`) and the end's pixel locking (:func:`end_lock_px`),
+    which moves the arc's end as it moves the tip, in quadrature, in the first-order
+    budget and the Monte Carlo alike."""
+    return math.hypot(ARC_END_MODEL_PX, end_lock_px(blur_sigma_px))
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -738,15 +744,15 @@ AXIS_MIN_STRETCH_KNOTS = 2.0
 #: The axis's model term, rad: how far the axis is off for the components it
 #: splits the displacement into (a bias the same for a whole series). Against
 #: rendered truth (``benchmarks.error_budget``) the parabola's tangent of a strip
-#: clamped vertical is off the true vertical by 2.1e-4 rad in every seed (scatter
-#: 1e-5; 1.3e-4 with the sub-pixel layout drawn per seed), but the components see
-#: less. An axis error turns both components alike (axial by +delta x deflection,
-#: the deflection by -delta x axial), so the turn is fitted to both at once: +9.1e-5
-#: rad clamped vertical, +1.2e-4 with the layout drawn and -2.8e-5 over clamp angles
-#: of -6 to 6 degrees; the largest is taken. (Fitted to one component at a time,
-#: biases that project onto only that one give figures that disagree, so they are
-#: not an axis error.)
-AXIS_MODEL_RAD = 1.2e-4
+#: clamped vertical is off the true vertical by 8.9e-5 rad in every seed (7.6e-5
+#: with the sub-pixel layout drawn per seed), but the components see less. An axis
+#: error turns both components alike (axial by +delta x deflection, the deflection
+#: by -delta x axial), so the turn is fitted to both at once: -2.2e-5 rad clamped
+#: vertical, +6.2e-5 with the layout drawn and -6.0e-5 over clamp angles of -6 to 6
+#: degrees; the largest is taken. (Fitted to one component at a time, biases that
+#: project onto only that one give figures that disagree, so they are not an axis
+#: error.)
+AXIS_MODEL_RAD = 6.2e-5
 
 
 @dataclass(frozen=True)
@@ -1270,7 +1276,7 @@ def measure_full_frame(
     tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
     normal = np.array([tangent[1], -tangent[0]])
     u_along_mm = centerline.u_tip_along_px / s
-    u_across_mm = max(shape.u_tip_across_mm, profile_lock_px(parameters.blur_sigma_px) / s)
+    u_across_mm = max(shape.u_tip_across_mm, PROFILE_LOCK_PX / s)
     # Per-frame part (noise, fit, calibration, the shape-dependent end model along
     # the tip's tangent); the end model's common offset and the clamp's position are
     # the same in every frame, so they are kept apart: they cancel in displacements
@@ -1360,7 +1366,7 @@ def measure_full_frame(
     arc = shape.length_mm
     u_arc_local = math.sqrt(
         u_along_mm**2
-        + (ARC_END_MODEL_PX / s) ** 2
+        + (arc_end_px(parameters.blur_sigma_px) / s) ** 2
         + (reference.u_clamp_px / s) ** 2
         + (0.0 if calibration is None else calibration["u_length"] ** 2)
     )
@@ -1644,15 +1650,13 @@ def monte_carlo_uncertainties(
     u_common = END_COMMON_PX / s
     u_shared = END_SHARED_PX / s
     u_frame = end_frame_px(parameters.blur_sigma_px) / s
-    u_arc_end = ARC_END_MODEL_PX / s
+    u_arc_end = arc_end_px(parameters.blur_sigma_px) / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
     chol0 = np.linalg.cholesky(cov0 + 1e-18 * np.eye(2))
     tip_normal = np.array([tangent[1], -tangent[0]])
-    lock_extra = math.sqrt(
-        max((profile_lock_px(parameters.blur_sigma_px) / s) ** 2 - shape.u_tip_across_mm**2, 0.0)
-    )
+    lock_extra = math.sqrt(max((PROFILE_LOCK_PX / s) ** 2 - shape.u_tip_across_mm**2, 0.0))
     draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
     for _ in range(n_samples):
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))

@@ -32,15 +32,16 @@ from metrology.full import (
     END_TANGENT_MODEL_RAD,
     FULL_QUANTITIES,
     MONTE_CARLO_QUANTITIES,
+    PROFILE_LOCK_PX,
     FullParameters,
     FullReference,
     FullResult,
     TipPath,
+    arc_end_px,
     end_lock_px,
     full_reference,
     measure_full_frame,
     monte_carlo_uncertainties,
-    profile_lock_px,
 )
 from metrology.paper import (
     PaperParameters,
@@ -716,8 +717,9 @@ def run_measurement(
 def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float) -> dict[str, Any]:
     """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``.
 
-    ``blur_sigma_px`` is the measurement's blur parameter, which sets the floor of
-    the tip's across-strip u (:func:`metrology.full.profile_lock_px`).
+    ``blur_sigma_px`` is the measurement's blur parameter, which sets the end's
+    pixel locking (:func:`metrology.full.end_lock_px`); the floor of the tip's
+    across-strip u is :data:`metrology.full.PROFILE_LOCK_PX`.
     """
     scale = reference.scale
     return {
@@ -732,9 +734,10 @@ def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float)
             "per_frame_along_tangent": END_FRAME_PX,
             "end_lock_along_tangent": end_lock_px(blur_sigma_px),
             "arc_length": ARC_END_MODEL_PX,
+            "arc_length_with_end_lock": arc_end_px(blur_sigma_px),
         },
         "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
-        "tip_across_floor_px": profile_lock_px(blur_sigma_px),
+        "tip_across_floor_px": PROFILE_LOCK_PX,
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "

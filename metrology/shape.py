@@ -698,6 +698,59 @@ def _uncertainties(
     return _spreads(fit.rows_over_points(queries), sd, correlation)
 
 
+@functools.lru_cache(maxsize=64)
+def expected_maximum(n: int) -> float:
+    """The mean of the largest of ``n`` independent standard normal deviates (0 for
+    one), by quadrature of ``x n phi(x) Phi(x)^(n - 1)``."""
+    if n <= 1:
+        return 0.0
+    x = np.linspace(-10.0, 10.0, 4001)
+    density = np.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)
+    cumulative = 0.5 * (1.0 + np.vectorize(math.erf)(x / math.sqrt(2.0)))
+    integrand = x * n * density * cumulative ** (n - 1)
+    return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(x)))
+
+
+#: How close to the largest curvature another knot interval's curvature must come,
+#: in its standard uncertainties, to be a candidate for the largest.
+MAX_CURVATURE_CANDIDATE_U = 2.0
+
+
+def _selection_bias(dense: _Dense, kappa: np.ndarray, k_max: int, u_kappa_max: float) -> float:
+    """The largest curvature's bias from being the largest, in its own u.
+
+    The largest |kappa| of the fit is the largest of the candidates' (knot intervals
+    whose |kappa| comes within :data:`MAX_CURVATURE_CANDIDATE_U` u of it), each off
+    by its own noise: along a strip curved alike over n intervals (a circular arc)
+    it lies about :func:`expected_maximum` (n) u above the true value, by
+    selection. Counted as an uncorrected bias beside u; nothing for one candidate
+    or a largest curvature carried on past the points.
+    """
+    n_grid = dense.kappa.size
+    if k_max >= n_grid or not u_kappa_max > 0:
+        return 0.0
+    magnitude = np.abs(dense.kappa)
+    close = magnitude >= abs(float(kappa[k_max])) - MAX_CURVATURE_CANDIDATE_U * u_kappa_max
+    return expected_maximum(int(np.unique(dense.interval[close]).size))
+
+
+def _clamp_interval_change(dense: _Dense, k_max: int) -> float:
+    """Where the largest |kappa| lies in the fit's first knot interval, how much the
+    curvature changes over that interval; else 0.
+
+    At C the spline is pinned by the clamp's weight and held on one side only, so
+    its curvature there is its least constrained: over rendered strips at 6 px/mm
+    it was off by up to 10 % at C where the interior was right to 0.1 %, far beyond
+    the u the points' noise gives it. Counted in the largest curvature's u.
+    """
+    if k_max >= dense.kappa.size or dense.interval[k_max] != 0:
+        return 0.0
+    inside = np.flatnonzero(dense.interval > 0)
+    if not inside.size:
+        return 0.0
+    return abs(float(dense.kappa[k_max]) - float(dense.kappa[inside[0]]))
+
+
 def fit_shape(
     points_mm: np.ndarray,
     *,
@@ -779,6 +832,11 @@ def fit_shape(
     k_max = int(np.argmax(np.abs(kappa)))
     u_phi0, u_theta, u_tip_across, u_kappa_max = _uncertainties(
         fit, dense, end, beyond, k_max, np.sqrt(sigma**2 / weights_squared), correlation
+    )
+    u_kappa_max = math.hypot(
+        u_kappa_max,
+        u_kappa_max * _selection_bias(dense, kappa, k_max, u_kappa_max),
+        _clamp_interval_change(dense, k_max),
     )
     return ShapeFit(
         s_mm=s,

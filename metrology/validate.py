@@ -597,15 +597,19 @@ def run_validation(
     return ValidationReport(quantities, checks, table, out_dir, figure, series, per_series, seeds)
 
 
-def sub_pixel_geometry(seed: int) -> tuple[float, float]:
+def sub_pixel_geometry(seed: int) -> tuple[float, float, float]:
     """The sub-pixel part of a validation series' layout, drawn from its seed.
 
-    A shift of the clamp's column within half a pixel either way and a length
-    added to the strip, within one pixel at the strip: where the strip's edges and
-    the reference tip's end fall on the pixel grid. Without it every series of a
-    run would share those phases, and the errors that follow them (the pixel
-    locking of the profiles and of the end) would be one draw for the whole run,
-    however many series it pools.
+    A shift of the clamp's column within half a pixel either way, a length added to
+    the strip, within one pixel at the strip, and the camera's distance within
+    :data:`DISTANCE_DRAW` of the preset's (a scale 1 % larger or smaller moves the
+    points of a strip 45 mm long by up to 5 px): where the strip's edges, its curled
+    stretches and the reference tip's end fall on the pixel grid. Without it every
+    series of a run would share those phases, and the errors that follow them (the
+    pixel locking of the profiles and of the end) would be one draw for the whole
+    run, however many series it pools. The clamp's column and the length alone
+    leave the rows at which a curl runs along the pixel rows nearly the same in
+    every series.
 
     Parameters
     ----------
@@ -618,14 +622,21 @@ def sub_pixel_geometry(seed: int) -> tuple[float, float]:
         In [-0.5, 0.5).
     length_extra_px : float
         In [0, 1): pixels at the strip's scale.
+    distance_factor : float
+        In [1 - DISTANCE_DRAW, 1 + DISTANCE_DRAW).
     """
     rng = np.random.default_rng([seed, _GEOMETRY_STREAM])
-    return float(rng.uniform(-0.5, 0.5)), float(rng.uniform(0.0, 1.0))
+    clamp_shift, length_extra = float(rng.uniform(-0.5, 0.5)), float(rng.uniform(0.0, 1.0))
+    return clamp_shift, length_extra, float(1.0 + rng.uniform(-DISTANCE_DRAW, DISTANCE_DRAW))
+
+
+#: Half the range of the camera distance :func:`sub_pixel_geometry` draws, relative.
+DISTANCE_DRAW = 0.01
 
 
 def with_sub_pixel_geometry(spec: SceneSpec) -> SceneSpec:
     """``spec`` with the sub-pixel layout :func:`sub_pixel_geometry` draws from its
-    seed: the clamp's column shifted and the strip lengthened.
+    seed: the clamp's column shifted, the strip lengthened and the camera moved.
 
     Parameters
     ----------
@@ -635,14 +646,15 @@ def with_sub_pixel_geometry(spec: SceneSpec) -> SceneSpec:
     Returns
     -------
     SceneSpec
-        The same scene but for ``clamp_u_px`` and ``strip_length_mm``, checked as
-        every spec is.
+        The same scene but for ``clamp_u_px``, ``strip_length_mm`` and
+        ``distance_mm``, checked as every spec is.
     """
-    clamp_shift_px, length_extra_px = sub_pixel_geometry(spec.seed)
+    clamp_shift_px, length_extra_px, distance_factor = sub_pixel_geometry(spec.seed)
     return dataclasses.replace(
         spec,
         clamp_u_px=spec.clamp_u_px + clamp_shift_px,
         strip_length_mm=spec.strip_length_mm + length_extra_px / spec.scale_px_per_mm_sample_plane,
+        distance_mm=spec.distance_mm * distance_factor,
     )
 
 

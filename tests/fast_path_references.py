@@ -21,7 +21,12 @@ from metrology import segmentation as seg
 from metrology.errors import MetrologyError
 from metrology.full import Window
 from metrology.results import CsvBlock
-from metrology.shape import END_CURVATURE_KNOTS, MAX_CORRELATION_LAG, ShapeFit
+from metrology.shape import (
+    END_CURVATURE_KNOTS,
+    MAX_CORRELATION_LAG,
+    ShapeFit,
+    expected_maximum,
+)
 
 
 def pixel_graph(skeleton: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
@@ -72,57 +77,34 @@ def sample(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def profile_centres(
     profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`metrology.centerline._profile_centres` as first written.
+    """:func:`metrology.centerline._profile_centres` written plainly.
 
-    Centre of each across-strip grey profile: the midpoint of its two half-level edges.
-
-    Each side's background level is the median of that side's outer samples, so a
-    soft shadow or an illumination gradient on one side moves neither edge: each
-    edge is where the profile crosses halfway between the strip's darkest level and
-    that side's own background.
-
-    Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
-    found.
+    Centre of each across-strip grey profile: the centroid of its darkness against
+    the line between the two sides' paper levels (each the median of that side's
+    outer samples). Returns the centre offsets ``(P,)`` and a mask of profiles with
+    darkness whose darkest sample is darker than both sides' paper.
     """
-    n_profiles, n_samples = profiles.shape
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
     left_outer = outer & (offsets < 0)
     right_outer = outer & (offsets > 0)
     if not left_outer.any() or not right_outer.any():
         left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
-    background_left = np.median(profiles[:, left_outer], axis=1)
-    background_right = np.median(profiles[:, right_outer], axis=1)
-    inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
-    inner_index = np.flatnonzero(inner)
-    lowest = inner_index[np.argmin(profiles[:, inner], axis=1)]
-    level = profiles[np.arange(n_profiles), lowest]
-    half_left = 0.5 * (background_left + level)
-    half_right = 0.5 * (background_right + level)
-    index = np.arange(n_samples)[None, :]
-    # Left edge: the last sample left of the minimum that is at or above half level.
-    above_left = (profiles >= half_left[:, None]) & (index < lowest[:, None])
-    has_left = above_left.any(axis=1)
-    k_left = np.where(has_left, n_samples - 1 - np.argmax(above_left[:, ::-1], axis=1), 0)
-    above_right = (profiles >= half_right[:, None]) & (index > lowest[:, None])
-    has_right = above_right.any(axis=1)
-    k_right = np.where(has_right, np.argmax(above_right, axis=1), n_samples - 1)
-    rows = np.arange(n_profiles)
-    step = offsets[1] - offsets[0]
-
-    def crossing(k_outer: np.ndarray, k_inner: np.ndarray, half: np.ndarray) -> np.ndarray:
-        a, b = profiles[rows, k_outer], profiles[rows, k_inner]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = np.where(a != b, (a - half) / (a - b), 0.5)
-        return offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
-
-    k_left_inner = np.minimum(k_left + 1, n_samples - 1)
-    k_right_inner = np.maximum(k_right - 1, 0)
-    edge_left = crossing(k_left, k_left_inner, half_left)
-    edge_right = crossing(k_right, k_right_inner, half_right)
-    contrast = np.minimum(background_left, background_right) - level
-    good = has_left & has_right & (contrast > 0)
-    centre = np.where(good, 0.5 * (edge_left + edge_right), 0.0)
-    return centre, good
+    paper_left = np.median(profiles[:, left_outer], axis=1)
+    paper_right = np.median(profiles[:, right_outer], axis=1)
+    x_left, x_right = offsets[left_outer].mean(), offsets[right_outer].mean()
+    window = (offsets > offsets[left_outer].max()) & (offsets < offsets[right_outer].min())
+    at = offsets[window].astype(float)
+    weights = (at - x_left) / (x_right - x_left) if x_right > x_left else np.zeros_like(at)
+    paper = paper_left[:, None] + (paper_right - paper_left)[:, None] * weights[None, :]
+    darkness = np.clip(paper - profiles[:, window], 0.0, None)
+    total = darkness.sum(axis=1)
+    moment = darkness @ at
+    contrast = np.minimum(paper_left, paper_right) - profiles[:, window].min(axis=1)
+    good = (total > 0) & (contrast > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        centre = moment / total
+    good &= np.isfinite(centre)
+    return np.where(good, centre, 0.0), good
 
 
 def background_level(grey: np.ndarray, mask: np.ndarray, thickness_px: float) -> float:
@@ -359,6 +341,17 @@ def fit_shape_reference(
     else:
         kappa_row = kappa_row_end
     u_kappa_max = spread(kappa_row)
+    if k_max < n_dense and u_kappa_max > 0:
+        # The largest of the candidate intervals' curvatures, biased by selection.
+        breaks = np.unique(knots)
+        interval = np.clip(np.searchsorted(breaks, grid, side="right") - 1, 0, breaks.size - 2)
+        close = np.abs(kappa[:n_dense]) >= abs(kappa[k_max]) - 2.0 * u_kappa_max
+        bias = expected_maximum(int(np.unique(interval[close]).size))
+        # In the first knot interval: the curvature's change over it too.
+        change = 0.0
+        if interval[k_max] == 0 and (interval > 0).any():
+            change = abs(kappa[k_max] - kappa[np.flatnonzero(interval > 0)[0]])
+        u_kappa_max = math.hypot(u_kappa_max, u_kappa_max * bias, change)
     return ShapeFit(
         s_mm=s,
         x_mm=r[:, 0],
@@ -887,72 +880,6 @@ def shape_rows(
 
 
 # --- centerline before the shared tail curve ------------------------------------------
-
-
-def profile_centres_with_views(
-    profiles: np.ndarray, offsets: np.ndarray, thickness: float, blur_sigma_px: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`metrology.centerline._profile_centres` before its kept columns, shared
-    sort and merged crossings.
-
-    Centre of each across-strip grey profile: the midpoint of its two half-level edges.
-
-    Each side's background level is the median of that side's outer samples, so a
-    soft shadow or an illumination gradient on one side moves neither edge: each
-    edge is where the profile crosses halfway between the strip's darkest level and
-    that side's own background.
-
-    Returns the centre offsets ``(P,)`` and a mask of profiles where both edges were
-    found. The numbers of the first version (``tests/fast_path_references.py``),
-    with the columns each step can use cut out as views.
-    """
-    n_profiles, n_samples = profiles.shape
-    outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    left_outer = outer & (offsets < 0)
-    right_outer = outer & (offsets > 0)
-    if not left_outer.any() or not right_outer.any():
-        left_outer, right_outer = offsets <= offsets[1], offsets >= offsets[-2]
-    background_left = cl._row_medians(profiles, cl._columns(left_outer))
-    background_right = cl._row_medians(profiles, cl._columns(right_outer))
-    inner = np.abs(offsets) <= 0.5 * thickness + blur_sigma_px + 0.5
-    inner_index = np.flatnonzero(inner)
-    lowest = inner_index[np.argmin(profiles[:, cl._columns(inner)], axis=1)]
-    rows = np.arange(n_profiles)
-    level = profiles[rows, lowest]
-    half_left = 0.5 * (background_left + level)
-    half_right = 0.5 * (background_right + level)
-    # Left edge: the last sample left of the minimum that is at or above half level;
-    # no minimum lies right of the last inner sample, so only the columns before it
-    # can hold one.
-    split = max(int(lowest.max()), 1)
-    above_left = profiles[:, :split] >= half_left[:, None]
-    above_left &= np.arange(split) < lowest[:, None]
-    k_left = split - 1 - np.argmax(above_left[:, ::-1], axis=1)
-    has_left = above_left[rows, k_left]  # argmax gives the first column when none is
-    k_left = np.where(has_left, k_left, 0)
-    # Right edge: the first sample right of the minimum at or above half level.
-    split = min(int(lowest.min()) + 1, n_samples - 1)
-    above_right = profiles[:, split:] >= half_right[:, None]
-    above_right &= np.arange(split, n_samples) > lowest[:, None]
-    k_right = np.argmax(above_right, axis=1)
-    has_right = above_right[rows, k_right]
-    k_right = np.where(has_right, split + k_right, n_samples - 1)
-    step = offsets[1] - offsets[0]
-
-    def crossing(k_outer: np.ndarray, k_inner: np.ndarray, half: np.ndarray) -> np.ndarray:
-        a, b = profiles[rows, k_outer], profiles[rows, k_inner]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fraction = np.where(a != b, (a - half) / (a - b), 0.5)
-        return offsets[k_outer] + np.sign(k_inner - k_outer) * np.clip(fraction, 0, 1) * step
-
-    k_left_inner = np.minimum(k_left + 1, n_samples - 1)
-    k_right_inner = np.maximum(k_right - 1, 0)
-    edge_left = crossing(k_left, k_left_inner, half_left)
-    edge_right = crossing(k_right, k_right_inner, half_right)
-    contrast = np.minimum(background_left, background_right) - level
-    good = has_left & has_right & (contrast > 0)
-    centre = np.where(good, 0.5 * (edge_left + edge_right), 0.0)
-    return centre, good
 
 
 def sample_inside(grey: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

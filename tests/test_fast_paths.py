@@ -168,61 +168,36 @@ def test_a_profiles_ends_are_its_extremes(seed, scale, step):
     st.floats(0.3, 2.5),
     st.sampled_from([0.25, 0.5]),
     st.booleans(),
-)
-@settings(max_examples=300, deadline=None)
-def test_profile_centres_equal_the_reference(seed, thickness, blur, step, quantised):
-    rng = np.random.default_rng(seed)
-    half = 0.5 * thickness + 3.0 * blur + 1.5
-    offsets = np.arange(-half, half + 1e-9, step)
-    n = int(rng.integers(1, 40))
-    centre = rng.uniform(-2.0, 2.0, (n, 1))
-    width = thickness * rng.uniform(0.5, 1.5, (n, 1))
-    depth = rng.uniform(-20.0, 180.0, (n, 1))  # some profiles have no contrast
-    profiles = 230.0 - depth * np.exp(-(((offsets - centre) / (0.5 * width)) ** 4))
-    profiles += rng.normal(0.0, rng.uniform(0.0, 30.0), profiles.shape)
-    if quantised:  # ties everywhere: the first minimum and the edge picks must agree
-        profiles = np.round(profiles / 16.0) * 16.0
-    got = cl._profile_centres(profiles, offsets, thickness, blur)
-    expected = reference.profile_centres(profiles, offsets, thickness, blur)
-    assert np.array_equal(got[0], expected[0]) and np.array_equal(got[1], expected[1])
-
-
-@given(
-    SEEDS,
-    st.floats(1.0, 12.0),
-    st.floats(0.3, 2.5),
-    st.sampled_from([0.25, 0.5]),
-    st.booleans(),
     st.floats(-0.3, 0.3),
     st.sampled_from(["none", "nan", "float32"]),
 )
 @settings(max_examples=300, deadline=None)
-def test_profile_centres_equal_the_version_before_merging(
+def test_profile_centres_equal_the_reference(
     seed, thickness, blur, step, quantised, shift, special
 ):
-    """The kept columns, the shared sort of both sides and the merged crossings give
-    the numbers of the version with views, on grids whose sides have as many outer
-    samples or not (``shift``), with NaN samples, and on float32 profiles."""
+    """The kept columns, the shared sort of both sides' medians and the in-place
+    darkness give the plain computation's numbers, on grids whose sides have as many
+    outer samples or not (``shift``), with NaN samples, and on float32 profiles."""
     rng = np.random.default_rng(seed)
     half = 0.5 * thickness + 3.0 * blur + 1.5
     offsets = np.arange(-half + shift, half + 1e-9, step)
     n = int(rng.integers(1, 40))
     centre = rng.uniform(-2.0, 2.0, (n, 1))
     width = thickness * rng.uniform(0.5, 1.5, (n, 1))
-    depth = rng.uniform(-20.0, 180.0, (n, 1))
+    depth = rng.uniform(-20.0, 180.0, (n, 1))  # some profiles have no contrast
     profiles = 230.0 - depth * np.exp(-(((offsets - centre) / (0.5 * width)) ** 4))
     profiles += rng.normal(0.0, rng.uniform(0.0, 30.0), profiles.shape)
-    if quantised:
+    if quantised:  # ties everywhere, as 8-bit levels give
         profiles = np.round(profiles / 16.0) * 16.0
     if special == "nan":
         profiles[rng.integers(0, n), rng.integers(0, offsets.size)] = np.nan
     elif special == "float32":
         profiles = profiles.astype(np.float32)
-    expected = reference.profile_centres_with_views(profiles, offsets, thickness, blur)
+    expected = reference.profile_centres(profiles, offsets, thickness, blur)
     for _ in range(2):  # the columns found, then kept
         got = cl._profile_centres(profiles, offsets, thickness, blur)
         assert got[0].dtype == expected[0].dtype
-        assert np.array_equal(got[0], expected[0], equal_nan=True)
+        assert np.array_equal(got[0], expected[0])
         assert np.array_equal(got[1], expected[1])
 
 

@@ -110,7 +110,7 @@ HONEST_LABELS = [
 #: terms along both tip tangents, is largest (and where, in these scenes, two
 #: biases of the rendered shadow cancel: docs/uncertainty.md). The displacement,
 #: the deflection and the chord angle carry the profiles' pixel locking at the
-#: ends (``full.profile_lock_px``), which small bends need (the paper preset's
+#: ends (``full.PROFILE_LOCK_PX``), which small bends need (the paper preset's
 #: coverage was 0.82-0.89 without it).
 RATIO_GUARD = 6.5
 

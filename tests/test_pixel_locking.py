@@ -19,11 +19,11 @@ import pytest
 from metrology import full
 from metrology.centerline import extract_centerline
 from metrology.full import (
+    PROFILE_LOCK_PX,
     FullParameters,
     end_lock_px,
     full_reference,
     measure_full_frame,
-    profile_lock_px,
 )
 from metrology.segmentation import auto_threshold, segment_strip
 from metrology.synth import make_preset, render_background, render_frame
@@ -77,7 +77,7 @@ def test_the_locking_floor_is_the_profile_centres_own_swing(blur_sigma_px):
     swing = float(np.std(offsets))
     # The floor is the measured standard deviation over phases: neither far below
     # it (the small bends' u would be understated) nor far above (inflated).
-    assert 0.75 * profile_lock_px(blur_sigma_px) <= swing <= 1.25 * profile_lock_px(blur_sigma_px)
+    assert 0.75 * PROFILE_LOCK_PX <= swing <= 1.25 * PROFILE_LOCK_PX
     # And it is a real effect at this blur: over a hundredth of a pixel.
     assert swing > 0.01
 

@@ -148,6 +148,25 @@ def test_circular_arc(radius_mm: float, theta_deg: float, rng: np.random.Generat
     )
 
 
+def test_the_largest_curvature_of_an_arc_is_covered_in_spite_of_being_a_maximum() -> None:
+    # Along a circular arc every knot interval's curvature is the true one plus its
+    # own noise, and the largest is their maximum: it lies above the truth by about
+    # the expected maximum of that many normal deviates (1.6 for 12 intervals) times
+    # u. Counted in u, an arc's largest curvature is within U = 2u in more than 90 %
+    # of noise draws (0.97 here); the curvature's own u alone covered 0.865.
+    rng = np.random.default_rng(7)
+    theta = math.radians(120.0)
+    z = []
+    for _ in range(200):
+        points, _ = arc(45.0, theta, rng=rng)
+        fit = fit_shape(points)
+        z.append((fit.max_curvature_per_mm - theta / 45.0) / fit.u_max_curvature_per_mm)
+    z = np.array(z)
+    assert np.mean(np.abs(z) <= 2.0) >= 0.9
+    # Still an uncertainty, not a bound a mile off: the errors reach past one u.
+    assert np.percentile(np.abs(z), 75) > 0.5
+
+
 def test_sign_convention_and_kappa_is_dphi_ds() -> None:
     # Starting downwards and swinging towards +x: phi grows from 0, theta and kappa > 0.
     points, _ = arc(30.0, math.radians(90.0))

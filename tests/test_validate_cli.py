@@ -142,19 +142,22 @@ def test_validate_refuses_a_series_count_below_one(value, tmp_path, capsys):
     assert not (tmp_path / "v").exists()
 
 
-def test_drawn_geometry_moves_the_clamp_and_the_strips_end_within_a_pixel(tmp_path):
+def test_drawn_geometry_moves_the_clamp_the_strips_end_and_the_camera(tmp_path):
     # --draw-geometry: each series' clamp column within half a pixel of the
-    # preset's and its strip longer by less than a pixel, both from its seed, so
-    # that the pixel grid's phases at the clamp and at the reference tip differ
-    # between series (the default layout is the preset's in every series).
+    # preset's, its strip longer by less than a pixel and the camera's distance
+    # within 1 %, all from its seed, so that the pixel grid's phases at the clamp,
+    # along the curled strip and at the reference tip differ between series (the
+    # default layout is the preset's in every series).
     from metrology.synth import make_preset
-    from metrology.validate import sub_pixel_geometry
+    from metrology.validate import DISTANCE_DRAW, sub_pixel_geometry
 
     draws = [sub_pixel_geometry(seed) for seed in range(50)]
     assert draws == [sub_pixel_geometry(seed) for seed in range(50)]
-    shifts, extras = np.array(draws).T
+    shifts, extras, factors = np.array(draws).T
     assert np.all((shifts >= -0.5) & (shifts < 0.5)) and np.all((extras >= 0) & (extras < 1))
-    assert shifts.std() > 0.2 and extras.std() > 0.2  # spread over the pixel, not fixed
+    assert np.all(np.abs(factors - 1.0) <= DISTANCE_DRAW)
+    # Spread over the pixel (and over the distance's range), not fixed.
+    assert shifts.std() > 0.2 and extras.std() > 0.2 and factors.std() > 0.4 * DISTANCE_DRAW
 
     out = tmp_path / "validation"
     options = ["validate", "--frames", "3", "--calibration-views", "10", "--out", str(out)]
@@ -163,7 +166,8 @@ def test_drawn_geometry_moves_the_clamp_and_the_strips_end_within_a_pixel(tmp_pa
     for k, seed in enumerate((3, 4)):
         scene = json.loads((out / f"series_{k}" / "scene" / "scene.json").read_text())["spec"]
         nominal = make_preset("sweep", n_frames=3, seed=seed)
-        shift, extra = sub_pixel_geometry(seed)
+        shift, extra, factor = sub_pixel_geometry(seed)
         assert scene["clamp_u_px"] == pytest.approx(nominal.clamp_u_px + shift)
         scale = nominal.fx_px / nominal.distance_mm
         assert scene["strip_length_mm"] == pytest.approx(nominal.strip_length_mm + extra / scale)
+        assert scene["distance_mm"] == pytest.approx(nominal.distance_mm * factor)
