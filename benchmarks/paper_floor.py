@@ -38,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.throughput import render_footage
+from benchmarks.throughput import add_footage_arguments, render_footage
 from metrology.paper import (
     PaperParameters,
     measure_paper_frame,
@@ -147,16 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--frames", type=int, default=150, help="frames of rendered footage")
-    parser.add_argument(
-        "--footage",
-        type=Path,
-        default=Path("benchmarks/footage"),
-        help="folder for the rendered footage (kept between runs)",
-    )
-    parser.add_argument(
-        "--formats", default="mp4,png", help="comma-separated: png, mp4 (default both)"
-    )
+    add_footage_arguments(parser, formats="mp4,png")
     args = parser.parse_args(argv)
     sources = render_footage(args.footage, args.frames)
     print(f"one thread, {args.frames} frames; ms per frame, mean over all but the first")

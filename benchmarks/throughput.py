@@ -47,6 +47,21 @@ from metrology.synth import make_preset, write_scene
 WIDTH, HEIGHT = 1920, 1080
 
 
+def add_footage_arguments(parser: argparse.ArgumentParser, *, formats: str) -> None:
+    """The footage options every benchmark on it takes: ``--frames``, ``--footage``
+    and ``--formats`` (default ``formats``)."""
+    parser.add_argument("--frames", type=int, default=150, help="frames of rendered footage")
+    parser.add_argument(
+        "--footage",
+        type=Path,
+        default=Path("benchmarks/footage"),
+        help="folder for the rendered footage (kept between runs)",
+    )
+    parser.add_argument(
+        "--formats", default=formats, help="comma-separated: png, mp4 (default both)"
+    )
+
+
 def render_footage(folder: Path, n_frames: int) -> dict[str, Path]:
     """The paper's scene at 1080p as PNGs and MP4 (reused when already there)."""
     spec = make_preset(
@@ -248,18 +263,9 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--frames", type=int, default=150, help="frames of rendered footage")
+    add_footage_arguments(parser, formats="png,mp4")
     parser.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="worker processes"
-    )
-    parser.add_argument(
-        "--footage",
-        type=Path,
-        default=Path("benchmarks/footage"),
-        help="folder for the rendered footage (kept between runs)",
-    )
-    parser.add_argument(
-        "--formats", default="png,mp4", help="comma-separated: png, mp4 (default both)"
     )
     parser.add_argument(
         "--long-frames",

@@ -8,15 +8,19 @@ Steps (all in image pixels):
    (:func:`scipy.sparse.csgraph.dijkstra`); spurs and the skeleton's forks into
    the corners of the tip are left out by construction.
 3. Refinement across the strip's width: along each point's normal the grey
-   profile is sampled and the point moved to the centroid of its darkness
-   (background level minus grey level). For a profile symmetric about the
-   centre line, which blur and noise keep, the centroid is the centre.
+   profile is sampled and the point moved to the centroid of its darkness (the
+   paper level, a line between the two sides' medians, minus the grey level).
+   For a profile symmetric about the centre line, which blur and noise keep,
+   the centroid is the centre, and it hardly depends on where the strip falls
+   on the pixel grid (:func:`_profile_centres`).
 4. Ends: the skeleton stops about half a thickness short of each end. The
    centerline starts at C (on the top image edge where the strip enters) and
    is extended along its end tangent to where the strip's integrated darkness
-   (each profile across the march read against its own background, the median
-   of its outer samples, so that uneven light does not move the end) falls to
-   half its value on the body: for a blurred square end, that is the true end.
+   (each profile across the march read against its own paper, each side's
+   median of its outer samples, so that uneven light or a shadow on one side
+   does not move the end) falls halfway from its value on the body to the
+   level beyond the end (a shadow cast past the end): for a blurred square end,
+   that is the true end.
    The body's points are then measured on beyond the trimmed skeleton, across
    the tail's quadratic, to :data:`END_MARGIN_THICKNESSES` of a thickness
    before the tip, so that the end tangent is measured rather than

@@ -719,9 +719,10 @@ def _register_validate(subparsers) -> None:
         "--draw-geometry",
         action="store_true",
         help="draw each series' sub-pixel layout from its seed (the clamp's column within "
-        "half a pixel, the strip's length within one more pixel), so that errors that "
-        "follow the pixel grid (the profiles' and the end's pixel locking) are drawn per "
-        "series too; by default every series has the preset's layout",
+        "half a pixel, the strip's length within one more pixel, the camera's distance "
+        "within 1 %%), so that errors that follow the pixel grid (the profiles' and the "
+        "end's pixel locking) are drawn per series too; by default every series has the "
+        "preset's layout",
     )
     parser.set_defaults(func=_run_validate)
 

@@ -525,9 +525,9 @@ def run_validation(
         Replace the results of an earlier validation in ``out_dir``.
     draw_geometry : bool
         Draw each series' sub-pixel layout from its seed
-        (:func:`sub_pixel_geometry`): the clamp's column and the strip's length,
-        so that errors that follow the pixel grid's phase are drawn per series
-        too. By default every series has the preset's layout.
+        (:func:`sub_pixel_geometry`): the clamp's column, the strip's length and
+        the camera's distance, so that errors that follow the pixel grid's phase
+        are drawn per series too. By default every series has the preset's layout.
 
     Returns
     -------
