@@ -32,7 +32,8 @@ from metrology.errors import MetrologyError
 #: Sample-plane scale of the rendered samples: the validation's 12.5 px/mm with the
 #: paper's 0.3 mm strip (3.75 px wide), in a 1100 x 700 px image. The uncertainty
 #: budget is measured at the paper's scale (12 to 15 px/mm); at 6 px/mm (a 0.7 mm
-#: strip, 4.2 px wide) theta_tip's u is short: 80 % of its errors within U.
+#: strip, 4.2 px wide) theta_tip's u is short: 85 % of its errors within U (88 %
+#: at 8 and 10 px/mm).
 SCALE_PX_PER_MM = 12.5
 STRIP_THICKNESS_MM = 0.3
 STRIP_LENGTH_MM = 45.0
