@@ -659,27 +659,15 @@ END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 ARC_END_MODEL_PX = 0.017
 
 
-#: theta_tip's end-tangent model term, as a length across the strip, px: a
-#: spline's end tangents amplify the centerline points' small shape-dependent
-#: biases (hundredths of a pixel), which the residual scatter behind the fit's own
-#: u does not show, over the lever of the end's knot interval. Against rendered
-#: truth (``benchmarks.error_budget``: theta's RMS error against the RMS of the
-#: fit's own u, over all 30 bent sweep frames and 12 seeds, at 12.5 px/mm, knots 5
-#: mm = 62.5 px apart) 5.0e-4 rad is missing clamped vertical, 8.4e-4 with the
-#: sub-pixel layout drawn per seed, nothing over clamp angles of -6 to 6 degrees;
-#: the largest, times the knot spacing, is taken (:func:`end_tangent_rad`). (5.0e-4
-#: left 89 % of theta's errors within U over 12 drawn layouts, seeds 100..111; a
-#: term fixed in radians left 85-88 % of them within U at 6 to 10 px/mm, where the
-#: knots are 40 to 50 px apart, and 93-95 % scaled so.)
-END_TANGENT_MODEL_PX = 8.4e-4 * 62.5
-
-
-def end_tangent_rad(knot_spacing_px: float) -> float:
-    """theta_tip's end-tangent model term (rad) for knots ``knot_spacing_px`` apart:
-    :data:`END_TANGENT_MODEL_PX` over the spacing, in the first-order budget and the
-    Monte Carlo alike."""
-    return END_TANGENT_MODEL_PX / float(knot_spacing_px)
-
+#: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
+#: centerline points' small shape-dependent biases (hundredths of a pixel), which
+#: the residual scatter behind the fit's own u does not show. Against rendered truth
+#: (``benchmarks.error_budget``: theta's RMS error against the RMS of the fit's own
+#: u, over all 30 bent sweep frames and 12 seeds) 5.0e-4 rad is missing clamped
+#: vertical, 8.4e-4 with the sub-pixel layout drawn per seed, nothing over clamp
+#: angles of -6 to 6 degrees; the largest is taken. (5.0e-4 left 89 % of theta's
+#: errors within U over 12 drawn layouts, seeds 100..111.)
+END_TANGENT_MODEL_RAD = 8.4e-4
 
 #: Pixel locking of the profile centres, px: a straight strip's centres are off
 #: by an amount that swings with where its edges fall on the pixel grid. Rendered
@@ -740,12 +728,6 @@ MIN_KNOT_SPACING_PX = 40.0
 
 def _knot_spacing_mm(parameters: FullParameters, scale_px_per_mm: float) -> float:
     return max(parameters.knot_spacing_mm, MIN_KNOT_SPACING_PX / scale_px_per_mm)
-
-
-def knot_spacing_px(parameters: FullParameters, scale_px_per_mm: float) -> float:
-    """The shape fit's knot spacing in pixels at a scale: the parameters' spacing,
-    at least :data:`MIN_KNOT_SPACING_PX`."""
-    return _knot_spacing_mm(parameters, scale_px_per_mm) * scale_px_per_mm
 
 
 #: Largest turn of the reference strip's fitted tangent from C over the stretch
@@ -1285,7 +1267,7 @@ def measure_full_frame(
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
     calibration = _calibration_spread(reference, centerline, s)
-    u_theta = math.hypot(shape.u_theta_tip_rad, end_tangent_rad(knot_spacing_px(parameters, s)))
+    u_theta = math.hypot(shape.u_theta_tip_rad, END_TANGENT_MODEL_RAD)
     u_kappa_max = shape.u_max_curvature_per_mm
 
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
@@ -1667,7 +1649,6 @@ def monte_carlo_uncertainties(
     u_shared = END_SHARED_PX / s
     u_frame = end_frame_px(parameters.blur_sigma_px) / s
     u_arc_end = arc_end_px(parameters.blur_sigma_px) / s
-    u_end_tangent = end_tangent_rad(knot_spacing_px(parameters, s))
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
@@ -1713,7 +1694,7 @@ def monte_carlo_uncertainties(
             # The arc length's end model replaces the tip's (per frame and shared):
             # its own measured bias, not the tip's along-strip offsets.
             length_offset=(u_arc_end * rng.standard_normal() - end_model - shared) * ratio,
-            theta_offset=u_end_tangent * rng.standard_normal(),
+            theta_offset=END_TANGENT_MODEL_RAD * rng.standard_normal(),
         )
         for name in MONTE_CARLO_QUANTITIES:
             draws[name].append(values[name])

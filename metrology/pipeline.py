@@ -29,6 +29,7 @@ from metrology.full import (
     END_COMMON_PX,
     END_FRAME_PX,
     END_SHARED_PX,
+    END_TANGENT_MODEL_RAD,
     FULL_QUANTITIES,
     MONTE_CARLO_QUANTITIES,
     PROFILE_LOCK_PX,
@@ -38,9 +39,7 @@ from metrology.full import (
     TipPath,
     arc_end_px,
     end_lock_px,
-    end_tangent_rad,
     full_reference,
-    knot_spacing_px,
     measure_full_frame,
     monte_carlo_uncertainties,
 )
@@ -667,7 +666,7 @@ def run_measurement(
     if references.full is not None:
         record["full_reference"] = references.full.record()
         record["uncertainty_budget"] = uncertainty_budget_record(
-            references.full, parameters=settings.full
+            references.full, blur_sigma_px=settings.full.blur_sigma_px
         )
     json_path = out_dir / "run.json"
     write_json(json_path, record)
@@ -715,17 +714,13 @@ def run_measurement(
     return RunSummary(out_dir, sum(counts.values()), dict(counts), references, state)
 
 
-def uncertainty_budget_record(
-    reference: FullReference, *, parameters: FullParameters
-) -> dict[str, Any]:
+def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float) -> dict[str, Any]:
     """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``.
 
-    ``parameters`` are the measurement's: the blur sets the end's pixel locking
-    (:func:`metrology.full.end_lock_px`), the knot spacing at the run's scale the
-    end-tangent term (:func:`metrology.full.end_tangent_rad`); the floor of the
-    tip's across-strip u is :data:`metrology.full.PROFILE_LOCK_PX`.
+    ``blur_sigma_px`` is the measurement's blur parameter, which sets the end's
+    pixel locking (:func:`metrology.full.end_lock_px`); the floor of the tip's
+    across-strip u is :data:`metrology.full.PROFILE_LOCK_PX`.
     """
-    blur_sigma_px = parameters.blur_sigma_px
     scale = reference.scale
     return {
         "method": "first order (GUM), standard uncertainties u (k = 1); U = 2u",
@@ -741,9 +736,7 @@ def uncertainty_budget_record(
             "arc_length": ARC_END_MODEL_PX,
             "arc_length_with_end_lock": arc_end_px(blur_sigma_px),
         },
-        "end_tangent_model_rad": end_tangent_rad(
-            knot_spacing_px(parameters, scale.scale_px_per_mm)
-        ),
+        "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
         "tip_across_floor_px": PROFILE_LOCK_PX,
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
