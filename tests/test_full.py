@@ -95,7 +95,7 @@ FULL_LABELS = [
 #: theta_tip 3.07 and the mean curvature 3.12 (over 12 drawn layouts, ``ipmc
 #: validate --series 12 --draw-geometry``, 2.7-3.3). The end-tangent term that
 #: keeps theta's errors within U in 90 % of frames over drawn layouts
-#: (``full.END_TANGENT_MODEL_PX``) leaves them a little above the target of 3 on
+#: (``full.END_TANGENT_MODEL_RAD``) leaves them a little above the target of 3 on
 #: the presets' layout, whose errors are smaller.
 NEAR_TARGET_LABELS = [
     "theta_tip (deg)",
