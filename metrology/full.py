@@ -662,12 +662,16 @@ ARC_END_MODEL_PX = 0.017
 #: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
 #: centerline points' small shape-dependent biases (hundredths of a pixel), which
 #: the residual scatter behind the fit's own u does not show. Against rendered truth
-#: (``benchmarks.error_budget``: theta's RMS error against the RMS of the fit's own
-#: u, over all 30 bent sweep frames and 12 seeds) 5.0e-4 rad is missing clamped
-#: vertical, 8.4e-4 with the sub-pixel layout drawn per seed, nothing over clamp
-#: angles of -6 to 6 degrees; the largest is taken. (5.0e-4 left 89 % of theta's
-#: errors within U over 12 drawn layouts, seeds 100..111.)
-END_TANGENT_MODEL_RAD = 8.4e-4
+#: (theta's RMS error against the RMS of the fit's own u): ``benchmarks.error_budget``
+#: at 12.5 px/mm (all 30 bent sweep frames, 12 seeds) finds 5.0e-4 rad missing
+#: clamped vertical, 8.4e-4 with the sub-pixel layout drawn per seed, nothing over
+#: clamp angles of -6 to 6 degrees; ``ipmc validate --draw-geometry`` (sweep, 6 to 12
+#: series) finds 0 and 1.4e-3 at 12.5 px/mm (seeds 0..11, 100..111), 1.7e-3 at 15
+#: and at 10 px/mm: the strip's curls lock to the pixel grid differently at each
+#: scale (at 15 px/mm the tightest curls' theta is 0.13 degree high on average,
+#: before this round's changes as after). The largest, 1.7e-3, is taken: with 8.4e-4
+#: only 77-82 % of theta's errors were within U at 15 px/mm.
+END_TANGENT_MODEL_RAD = 1.7e-3
 
 #: Pixel locking of the profile centres, px: a straight strip's centres are off
 #: by an amount that swings with where its edges fall on the pixel grid. Rendered

@@ -29,13 +29,10 @@ from metrology.batch import (
 from metrology.cli import main
 from metrology.errors import MetrologyError
 
-#: Sample-plane scale of the rendered samples: the validation's 12.5 px/mm with the
-#: paper's 0.3 mm strip (3.75 px wide), in a 1100 x 700 px image. The uncertainty
-#: budget is measured at the paper's scale (12 to 15 px/mm); at 6 px/mm (a 0.7 mm
-#: strip, 4.2 px wide) theta_tip's u is short: 85 % of its errors within U (88 %
-#: at 8 and 10 px/mm).
-SCALE_PX_PER_MM = 12.5
-STRIP_THICKNESS_MM = 0.3
+#: Sample-plane scale of the rendered samples: 6 px/mm with a 0.7 mm strip is 4.2 px
+#: wide, like the paper's 0.3 mm strip at 14 px/mm, in a 528 x 336 px image.
+SCALE_PX_PER_MM = 6.0
+STRIP_THICKNESS_MM = 0.7
 STRIP_LENGTH_MM = 45.0
 #: Camera distance Z and the circle's plane behind the strip dz of every preset.
 DISTANCE_MM, CIRCLE_OFFSET_MM = 200.0, 4.0
@@ -158,8 +155,8 @@ def check_against_truth(summary, study) -> None:
         assert truth["max_curvature_per_mm"][0] == pytest.approx(
             math.radians(peak_deg) / STRIP_LENGTH_MM, rel=1e-9
         )
-        # The parallax-corrected scale is the strip plane's: f / Z = 12.5 px/mm exactly,
-        # found to the circle fit's precision (a 600 px rim, located to 0.05 px).
+        # The parallax-corrected scale is the strip plane's: f / Z = 6 px/mm exactly,
+        # found to the circle fit's precision (a 300 px rim, located to 0.05 px).
         assert result.scale_px_per_mm == pytest.approx(SCALE_PX_PER_MM, rel=2e-4)
     # The design's coverage target: |error| <= U in at least 90 % of cases.
     assert theta_within_u >= 0.9 * n_full
