@@ -17,11 +17,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import special
 from scipy.linalg import lapack
 
 from metrology.errors import MetrologyError
 
-__all__ = ["END_CURVATURE_KNOTS", "ShapeFit", "fit_shape"]
+__all__ = ["END_CURVATURE_KNOTS", "ShapeFit", "expected_maximum", "fit_shape"]
 
 #: Length of the last stretch of the fit, in knot spacings, whose mean curvature
 #: carries the curve on from the last point to the tip.
@@ -700,14 +701,23 @@ def _uncertainties(
 
 @functools.lru_cache(maxsize=64)
 def expected_maximum(n: int) -> float:
-    """The mean of the largest of ``n`` independent standard normal deviates (0 for
-    one), by quadrature of ``x n phi(x) Phi(x)^(n - 1)``."""
+    """The mean of the largest of ``n`` independent standard normal deviates.
+
+    Parameters
+    ----------
+    n : int
+        How many deviates; 1 or fewer gives 0.
+
+    Returns
+    -------
+    float
+        ``integral of x n phi(x) Phi(x)^(n - 1) dx``, by the trapezoidal rule on
+        [-10, 10] (0.5642 for 2, 1.5388 for 10).
+    """
     if n <= 1:
         return 0.0
     x = np.linspace(-10.0, 10.0, 4001)
-    density = np.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)
-    cumulative = 0.5 * (1.0 + np.vectorize(math.erf)(x / math.sqrt(2.0)))
-    integrand = x * n * density * cumulative ** (n - 1)
+    integrand = x * n * special.ndtr(x) ** (n - 1) * np.exp(-0.5 * x * x) / math.sqrt(2 * math.pi)
     return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(x)))
 
 
