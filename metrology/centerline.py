@@ -623,15 +623,10 @@ def _profile_centres(
     medians come from one sort when they have as many samples.
     """
     columns = _profile_columns(offsets, thickness, blur_sigma_px)
-    paper_left, paper_right = _side_medians(profiles, columns.left, columns.right)
-    window = profiles[:, columns.window]
-    darkness = np.subtract(paper_right, paper_left)[:, None] * columns.weights[None, :]
-    darkness += paper_left[:, None]
-    darkness -= window
-    np.clip(darkness, 0.0, None, out=darkness)
+    darkness, paper_left, paper_right = _darkness(profiles, columns)
     total = darkness.sum(axis=1)
     moment = darkness @ columns.window_offsets
-    contrast = np.minimum(paper_left, paper_right) - window.min(axis=1)
+    contrast = np.minimum(paper_left, paper_right) - profiles[:, columns.window].min(axis=1)
     good = (total > 0) & (contrast > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         centre = np.where(good, moment / np.where(good, total, 1.0), 0.0)
@@ -689,6 +684,20 @@ def _profile_columns(
             _PROFILE_COLUMNS.clear()
         _PROFILE_COLUMNS[key] = found
     return found
+
+
+def _darkness(
+    profiles: np.ndarray, columns: _ProfileColumns
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each profile's darkness over its window, ``(P, W)``: the line between its two
+    sides' paper levels (each the median of that side's outer samples) less the
+    profile, clipped at zero; and the two paper levels ``(P,)``."""
+    paper_left, paper_right = _side_medians(profiles, columns.left, columns.right)
+    darkness = np.subtract(paper_right, paper_left)[:, None] * columns.weights[None, :]
+    darkness += paper_left[:, None]
+    darkness -= profiles[:, columns.window]
+    np.clip(darkness, 0.0, None, out=darkness)
+    return darkness, paper_left, paper_right
 
 
 #: :func:`_profile_columns`'s grids, by their offsets, thickness and blur.
@@ -971,55 +980,26 @@ END_PEDESTAL_GAP_SIGMAS = 2.0
 END_PEDESTAL_MIN_STEPS = 8
 
 
-@dataclass(frozen=True)
-class _MarchColumns:
-    """The march's profile samples: each side's outer ones (its paper), the inner ones
-    (the strip and its blur), and where the inner ones lie between the two sides'
-    outer samples (0 at the left's mean offset, 1 at the right's)."""
-
-    left: slice | np.ndarray
-    right: slice | np.ndarray
-    inner: slice | np.ndarray
-    weights: np.ndarray
-
-
-def _march_columns(offsets: np.ndarray, outer: np.ndarray) -> _MarchColumns:
-    """:class:`_MarchColumns` of ``offsets`` with ``outer`` samples; both sides read
-    all outer samples when one side has none."""
-    left, right = outer & (offsets < 0), outer & (offsets > 0)
-    if not left.any() or not right.any():
-        left = right = outer
-    x_left, x_right = float(offsets[left].mean()), float(offsets[right].mean())
-    inner = ~outer
-    weights = (
-        (offsets[inner] - x_left) / (x_right - x_left)
-        if x_right > x_left
-        else np.zeros(np.count_nonzero(inner))
-    )
-    return _MarchColumns(_columns(left), _columns(right), _columns(inner), weights)
-
-
 def _end_darkness(
-    grey: np.ndarray, curve: _TailCurve, offsets: np.ndarray, columns: _MarchColumns, reach: float
+    grey: np.ndarray,
+    curve: _TailCurve,
+    offsets: np.ndarray,
+    columns: _ProfileColumns,
+    reach: float,
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Steps along the tail's quadratic from 2 px before its anchor to ``reach``
     beyond it, each profile's integrated darkness across them, and whether every
     profile lies inside the image.
 
-    Each profile's darkness is taken against its own paper: each side's level (the
-    median of its outer samples), interpolated linearly across the strip, so that a
-    soft shadow falling on one side of the end is not read as the strip's darkness
-    (or its lack).
+    Each profile's darkness is taken against its own paper, as the body's profiles'
+    (:func:`_darkness`), so that a soft shadow falling on one side of the end is not
+    read as the strip's darkness (or its lack).
     """
     steps = np.arange(-2.0, reach, 0.25)
     centres = curve.at(steps)
     u = centres[:, 0, None] + offsets[None, :] * curve.normal[0]
     v = centres[:, 1, None] + offsets[None, :] * curve.normal[1]
-    samples = _sample(grey, u, v)
-    paper_left, paper_right = _side_medians(samples, columns.left, columns.right)
-    paper = np.subtract(paper_right, paper_left)[:, None] * columns.weights[None, :]
-    paper += paper_left[:, None]
-    darkness = np.clip(paper - samples[:, columns.inner], 0.0, None).sum(axis=1) * 0.25
+    darkness = _darkness(_sample(grey, u, v), columns)[0].sum(axis=1) * 0.25
     height, width = grey.shape[:2]
     return steps, darkness, bool(_profiles_inside(u, v, width, height).all())
 
@@ -1081,14 +1061,12 @@ def _find_tip(
     the darkness falls halfway from the body's (the median over the steps before the
     body's last point) to the level beyond the end (:func:`_pedestal`). ``curve`` is
     :func:`_tail_curve` of ``points`` and ``thickness`` when already computed. The
-    paper levels are :func:`_side_medians` (numpy's medians, one sort).
+    march's columns are the body profiles' (:func:`_profile_columns`), kept per grid.
     """
     if curve is None:
         curve = _tail_curve(points, thickness)
     reach = thickness + 6.0 * blur_sigma_px + 4.0
-    columns = _march_columns(
-        offsets, np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
-    )
+    columns = _profile_columns(offsets, thickness, blur_sigma_px)
     found = None
     for march in range(1, END_MARCH_REACHES + 1):
         steps, darkness, inside = _end_darkness(grey, curve, offsets, columns, march * reach)

@@ -648,7 +648,6 @@ def _refine_clamp(
 END_COMMON_PX = 0.010
 END_SHARED_PX = 0.015
 END_FRAME_PX = 0.018
-END_MODEL_PX = math.sqrt(END_COMMON_PX**2 + END_SHARED_PX**2 + END_FRAME_PX**2)
 
 #: The arc length's end-model term, px: the along-strip error of the tip and the
 #: fit's shortening of tightly curled strips, as the arc length's own bias measures

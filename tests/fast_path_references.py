@@ -967,7 +967,8 @@ def find_tip(
     March past the body's last point to the half-darkness end; return it and its u.
 
     Each profile across the march takes its own paper level: each side's median of
-    its outer samples, interpolated linearly across the strip. The end is halfway
+    its outer samples (its two outermost samples where it has none), interpolated
+    linearly across the samples between them. The end is halfway
     between the body's darkness and the level beyond the end (a line through the
     medians of the two halves of the steps from two blur sigmas and half a pixel
     past the first crossing on, at that crossing; none below eight such steps).
@@ -977,9 +978,10 @@ def find_tip(
     outer = np.abs(offsets) >= 0.5 * thickness + 2.0 * blur_sigma_px + 0.5
     left, right = outer & (offsets < 0), outer & (offsets > 0)
     if not left.any() or not right.any():
-        left = right = outer
+        left, right = offsets <= offsets[1], offsets >= offsets[-2]
+    inner = (offsets > offsets[left].max()) & (offsets < offsets[right].min())
     x_left, x_right = offsets[left].mean(), offsets[right].mean()
-    weights = (offsets[~outer] - x_left) / (x_right - x_left) if x_right > x_left else 0.0
+    weights = (offsets[inner] - x_left) / (x_right - x_left) if x_right > x_left else 0.0
 
     def first_crossing(steps, darkness, half):
         below = np.flatnonzero((darkness < half) & (steps > 0))
@@ -1004,7 +1006,7 @@ def find_tip(
         paper_left = np.median(samples[:, left], axis=1)
         paper_right = np.median(samples[:, right], axis=1)
         paper = paper_left[:, None] + (paper_right - paper_left)[:, None] * weights
-        darkness = np.clip(paper - samples[:, ~outer], 0.0, None).sum(axis=1) * 0.25
+        darkness = np.clip(paper - samples[:, inner], 0.0, None).sum(axis=1) * 0.25
         body = darkness[steps <= 0.0]
         plateau = float(np.median(body)) if body.size else float(darkness.max())
         if plateau <= 0:
