@@ -80,9 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--draw-geometry",
         action="store_true",
-        help="draw each seed's sub-pixel layout (clamp column, strip length) as "
-        "ipmc validate --draw-geometry does, so that the pixel grid's phases at the clamp "
-        "and the reference tip change between seeds",
+        help="draw each seed's sub-pixel layout (clamp column, strip length, camera "
+        "distance) as ipmc validate --draw-geometry does, so that the pixel grid's phases "
+        "at the clamp, along the strip and at the reference tip change between seeds",
     )
     args = parser.parse_args(argv)
     frames = [int(part) for part in args.frames.split(",")]
