@@ -658,19 +658,47 @@ END_FRAME_PX = 0.018
 ARC_END_MODEL_PX = 0.017
 
 
-#: theta_tip's end-tangent model term, rad. A spline's end tangents amplify the
-#: centerline points' small shape-dependent biases (hundredths of a pixel), which
-#: the residual scatter behind the fit's own u does not show. Against rendered truth
-#: (theta's RMS error against the RMS of the fit's own u): ``benchmarks.error_budget``
-#: at 12.5 px/mm (all 30 bent sweep frames, 12 seeds) finds 5.0e-4 rad missing
-#: clamped vertical, 8.4e-4 with the sub-pixel layout drawn per seed, nothing over
-#: clamp angles of -6 to 6 degrees; ``ipmc validate --draw-geometry`` (sweep, 6 to 12
-#: series) finds 0 and 1.4e-3 at 12.5 px/mm (seeds 0..11, 100..111), 1.7e-3 at 15
-#: and at 10 px/mm: the strip's curls lock to the pixel grid differently at each
-#: scale (at 15 px/mm the tightest curls' theta is 0.13 degree high on average,
-#: before this round's changes as after). The largest, 1.7e-3, is taken: with 8.4e-4
-#: only 77-82 % of theta's errors were within U at 15 px/mm.
-END_TANGENT_MODEL_RAD = 1.7e-3
+#: theta_tip's end-tangent model term, rad per radian of theta_tip. A spline's end
+#: tangents amplify the centerline points' small shape-dependent biases (hundredths
+#: of a pixel), which the residual scatter behind the fit's own u does not show, and
+#: over the tightest curls the cubic over-turns the tip tangent (``fit_shape``'s
+#: ``max_turn_per_knot_rad``). Against rendered truth (``ipmc validate
+#: --draw-geometry``, sweep, 8 to 12 series at 10, 12.5 and 15 px/mm, each series
+#: with its own calibration, which does not enter an angle) what theta's errors need
+#: beyond the fit's own u grows with the bending: nothing below 90 degrees at 12.5
+#: and 15 px/mm, 2e-4 to 8e-4 rad per radian above. With this term and the start
+#: tangent's departure from the reference axis (:func:`start_departure_rad`), 93 to
+#: 98 % of theta's errors are within U in each pooled run and the median U is 3.0 to
+#: 3.7 times the median |error|. (A constant 1.7e-3 rad, what the tightest curls
+#: at 15 px/mm needed, doubled theta's U at small angles.)
+END_TANGENT_PER_RAD = 2.5e-4
+
+
+def end_tangent_model_rad(theta_tip_rad: float) -> float:
+    """theta_tip's end-tangent model term (rad) for a strip bent by ``theta_tip_rad``:
+    :data:`END_TANGENT_PER_RAD` times ``|theta_tip|``, as the end tangents'
+    shape-dependent biases grow with the strip's turning."""
+    return END_TANGENT_PER_RAD * abs(float(theta_tip_rad))
+
+
+def start_departure_rad(shape: ShapeFit, reference: FullReference) -> float:
+    """How far the fit's start tangent phi(0) departs from the reference axis beyond
+    both their uncertainties (rad; 0 where it does not).
+
+    A clamped strip leaves the clamp along the reference axis in every frame, so its
+    fitted phi(0) should agree with the reference frame's axis to within their u.
+    Where it does not, the departure is the start tangent's own error (the points
+    nearest C are biased by about 0.01-0.03 px towards the side the strip bends to,
+    which turned phi(0) by 0.05-0.16 degree on rendered arcs at 6-10 px/mm), or a
+    strip that turns in its clamp: either way theta_tip = phi(L) - phi(0) is
+    uncertain by it, and it is counted in theta_tip's u.
+    """
+    if reference.length0_mm <= 0:
+        return 0.0
+    departure = math.remainder(float(shape.phi_rad[0]) - reference.phi0_rad, math.tau)
+    excess = departure**2 - shape.u_phi0_rad**2 - reference.u_phi0_rad**2
+    return math.sqrt(excess) if excess > 0 else 0.0
+
 
 #: Pixel locking of the profile centres, px: a straight strip's centres are off
 #: by an amount that swings with where its edges fall on the pixel grid. Rendered
@@ -689,39 +717,76 @@ PROFILE_LOCK_PX = 0.0165
 #: an amount that swings with where the end falls on the grid. Over sub-pixel end
 #: positions (rendered, noise-free, straight strips) its standard deviation is
 #: 0.051, 0.035, 0.020 and 0.011 px for a blur of 0.5, 0.7, 1.0 and 1.4 px with
-#: the end along the rows, 0.027-0.032 px at 45 degrees and under 0.02 px at 10-30
-#: degrees (blur 0.7). This over the blur sigma bounds the worst direction up to a
-#: blur of 0.7 px and the rest above it. The end model's terms were measured on
-#: one layout, with one phase for the reference tip in every series; with the
-#: layout drawn per series (``ipmc validate --draw-geometry``) the reference tip's
-#: along error is 0.046 px RMS (-0.11 to +0.05 px over 20 scales), the same in
-#: every displacement of a series.
+#: the end along the rows. This over the blur sigma bounds it up to a blur of 0.7
+#: px and above. The end model's terms were measured on one layout, with one phase
+#: for the reference tip in every series; with the layout drawn per series
+#: (``ipmc validate --draw-geometry``) the reference tip's along error is 0.046 px
+#: RMS (-0.11 to +0.05 px over 20 scales), the same in every displacement of a
+#: series.
 END_LOCK_PX2 = 0.0245
 
+#: An end face at an angle to the pixel rows (or columns) crosses several pixel
+#: phases across the strip's width, which average out: rendered noise-free (straight
+#: strips clamped at 0 to 45 degrees, 24 sub-pixel layouts each), the swing is as
+#: large as along the rows up to 6 degrees, 0.015-0.021 px at 9 degrees, and beyond
+#: 12 degrees 0.003-0.020 px at a blur of 0.5 px, 0.004-0.009 px at 0.7, 0.004-0.008
+#: px at 1.0 and 0.007-0.012 px at 1.4 (0.025 px exactly on the diagonal at 1.4).
+#: An end whose tangent lies more than END_LOCK_NEAR_AXIS_DEG off both pixel axes
+#: takes END_LOCK_OFF_AXIS_FRACTION of the term along the rows, at least
+#: END_LOCK_OFF_AXIS_MIN_PX.
+END_LOCK_NEAR_AXIS_DEG = 10.0
+END_LOCK_OFF_AXIS_FRACTION = 0.4
+END_LOCK_OFF_AXIS_MIN_PX = 0.012
 
-def end_lock_px(blur_sigma_px: float) -> float:
+
+def off_axis_deg(direction_px: np.ndarray) -> float:
+    """Angle (degrees, 0 to 45) between an image-plane direction and the nearer
+    pixel axis."""
+    angle = math.degrees(math.atan2(abs(float(direction_px[1])), abs(float(direction_px[0]))))
+    return min(angle, 90.0 - angle)
+
+
+def end_lock_px(blur_sigma_px: float, direction_px: np.ndarray | None = None) -> float:
     """The tip end's pixel locking along the strip (standard deviation, px).
 
     A per-frame term of the tip's along-strip u, beside the end model's
     per-frame part: the reference frame's tip carries it into every displacement.
-    A sharper blur than 0.5 px is taken as 0.5.
+    ``END_LOCK_PX2 / sigma`` (a blur sharper than 0.5 px is taken as 0.5) for an
+    end face along the pixel rows or columns, which is what ``direction_px=None``
+    (the tip's tangent in image pixels) gives; for a tangent more than
+    :data:`END_LOCK_NEAR_AXIS_DEG` off both axes, :data:`END_LOCK_OFF_AXIS_FRACTION`
+    of it, at least :data:`END_LOCK_OFF_AXIS_MIN_PX`.
     """
-    return END_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
+    along_rows = END_LOCK_PX2 / max(float(blur_sigma_px), 0.5)
+    if direction_px is None or off_axis_deg(direction_px) <= END_LOCK_NEAR_AXIS_DEG:
+        return along_rows
+    return min(along_rows, max(END_LOCK_OFF_AXIS_FRACTION * along_rows, END_LOCK_OFF_AXIS_MIN_PX))
 
 
-def end_frame_px(blur_sigma_px: float) -> float:
+def end_frame_px(blur_sigma_px: float, direction_px: np.ndarray | None = None) -> float:
     """The tip's per-frame along-strip model term (px): the end model's per-frame
     part (:data:`END_FRAME_PX`) and the end's pixel locking (:func:`end_lock_px`)
     in quadrature, in the first-order budget and the Monte Carlo alike."""
-    return math.hypot(END_FRAME_PX, end_lock_px(blur_sigma_px))
+    return math.hypot(END_FRAME_PX, end_lock_px(blur_sigma_px, direction_px))
 
 
-def arc_end_px(blur_sigma_px: float) -> float:
+def arc_end_px(blur_sigma_px: float, direction_px: np.ndarray | None = None) -> float:
     """The arc length's end term (px): the end model's bias of the arc length
     (:data:`ARC_END_MODEL_PX`) and the end's pixel locking (:func:`end_lock_px`),
     which moves the arc's end as it moves the tip, in quadrature, in the first-order
     budget and the Monte Carlo alike."""
-    return math.hypot(ARC_END_MODEL_PX, end_lock_px(blur_sigma_px))
+    return math.hypot(ARC_END_MODEL_PX, end_lock_px(blur_sigma_px, direction_px))
+
+
+def tip_direction_px(centerline: CenterlinePx, reach_px: float = 3.0) -> np.ndarray:
+    """The strip's direction at its tip in image pixels: from the last centerline
+    point at least ``reach_px`` before the tip to the tip (unit vector)."""
+    points = centerline.points_px
+    distance = np.hypot(*(centerline.tip_px - points).T)
+    before = np.flatnonzero(distance >= reach_px)
+    step = centerline.tip_px - points[before[-1] if before.size else 0]
+    norm = float(np.hypot(*step))
+    return step / norm if norm > 0 else np.array([0.0, 1.0])
 
 
 #: Shortest knot spacing in pixels: curvature is not resolved over less than a
@@ -1270,7 +1335,11 @@ def measure_full_frame(
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
     calibration = _calibration_spread(reference, centerline, s)
-    u_theta = math.hypot(shape.u_theta_tip_rad, END_TANGENT_MODEL_RAD)
+    u_theta = math.hypot(
+        shape.u_theta_tip_rad,
+        end_tangent_model_rad(shape.theta_tip_rad),
+        start_departure_rad(shape, reference),
+    )
     u_kappa_max = shape.u_max_curvature_per_mm
 
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
@@ -1282,7 +1351,8 @@ def measure_full_frame(
     # the tip's tangent); the end model's common offset and the clamp's position are
     # the same in every frame, so they are kept apart: they cancel in displacements
     # and in the tip path.
-    u_end_frame_px = end_frame_px(parameters.blur_sigma_px)
+    direction_px = tip_direction_px(centerline)
+    u_end_frame_px = end_frame_px(parameters.blur_sigma_px, direction_px)
     tip_cov = (
         (u_along_mm**2 + (u_end_frame_px / s) ** 2) * np.outer(tangent, tangent)
         + u_across_mm**2 * np.outer(normal, normal)
@@ -1367,7 +1437,7 @@ def measure_full_frame(
     arc = shape.length_mm
     u_arc_local = math.sqrt(
         u_along_mm**2
-        + (arc_end_px(parameters.blur_sigma_px) / s) ** 2
+        + (arc_end_px(parameters.blur_sigma_px, direction_px) / s) ** 2
         + (reference.u_clamp_px / s) ** 2
         + (0.0 if calibration is None else calibration["u_length"] ** 2)
     )
@@ -1650,14 +1720,18 @@ def monte_carlo_uncertainties(
     tangent = result.tip_tangent
     u_common = END_COMMON_PX / s
     u_shared = END_SHARED_PX / s
-    u_frame = end_frame_px(parameters.blur_sigma_px) / s
-    u_arc_end = arc_end_px(parameters.blur_sigma_px) / s
+    direction_px = None if result.centerline is None else tip_direction_px(result.centerline)
+    u_frame = end_frame_px(parameters.blur_sigma_px, direction_px) / s
+    u_arc_end = arc_end_px(parameters.blur_sigma_px, direction_px) / s
     u_clamp = reference.u_clamp_px / s
     u_cal = reference.u_calibration_px / s
     cov0 = reference.tip0_cov_mm2
     chol0 = np.linalg.cholesky(cov0 + 1e-18 * np.eye(2))
     tip_normal = np.array([tangent[1], -tangent[0]])
     lock_extra = math.sqrt(max((PROFILE_LOCK_PX / s) ** 2 - shape.u_tip_across_mm**2, 0.0))
+    u_theta_model = math.hypot(
+        end_tangent_model_rad(shape.theta_tip_rad), start_departure_rad(shape, reference)
+    )
     draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
     for _ in range(n_samples):
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
@@ -1697,7 +1771,7 @@ def monte_carlo_uncertainties(
             # The arc length's end model replaces the tip's (per frame and shared):
             # its own measured bias, not the tip's along-strip offsets.
             length_offset=(u_arc_end * rng.standard_normal() - end_model - shared) * ratio,
-            theta_offset=END_TANGENT_MODEL_RAD * rng.standard_normal(),
+            theta_offset=u_theta_model * rng.standard_normal(),
         )
         for name in MONTE_CARLO_QUANTITIES:
             draws[name].append(values[name])

@@ -8,6 +8,7 @@ drives it and writes ``measurements.csv`` row by row and ``run.json``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import sys
 import time
@@ -28,8 +29,9 @@ from metrology.full import (
     ARC_END_MODEL_PX,
     END_COMMON_PX,
     END_FRAME_PX,
+    END_LOCK_NEAR_AXIS_DEG,
     END_SHARED_PX,
-    END_TANGENT_MODEL_RAD,
+    END_TANGENT_PER_RAD,
     FULL_QUANTITIES,
     MONTE_CARLO_QUANTITIES,
     PROFILE_LOCK_PX,
@@ -714,6 +716,10 @@ def run_measurement(
     return RunSummary(out_dir, sum(counts.values()), dict(counts), references, state)
 
 
+#: A tip tangent far from both pixel axes, for the end locking's off-axis term.
+_DIAGONAL = np.array([math.sqrt(0.5), math.sqrt(0.5)])
+
+
 def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float) -> dict[str, Any]:
     """The terms of ``full`` mode's first-order uncertainty budget, for ``run.json``.
 
@@ -733,21 +739,27 @@ def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float)
             "shared_along_tangent": END_SHARED_PX,
             "per_frame_along_tangent": END_FRAME_PX,
             "end_lock_along_tangent": end_lock_px(blur_sigma_px),
+            "end_lock_along_tangent_off_axis": end_lock_px(blur_sigma_px, _DIAGONAL),
+            "end_lock_near_axis_deg": END_LOCK_NEAR_AXIS_DEG,
             "arc_length": ARC_END_MODEL_PX,
             "arc_length_with_end_lock": arc_end_px(blur_sigma_px),
         },
-        "end_tangent_model_rad": END_TANGENT_MODEL_RAD,
+        "end_tangent_model_rad_per_rad": END_TANGENT_PER_RAD,
         "tip_across_floor_px": PROFILE_LOCK_PX,
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
             "tip: along-strip end localisation (noise of the half-darkness crossing plus "
-            "the end model's per-frame part and the end's pixel locking, "
-            "end_lock_along_tangent) and across-strip fit uncertainty, at least "
+            "the end model's per-frame part and the end's pixel locking: "
+            "end_lock_along_tangent where the tip's tangent lies within "
+            "end_lock_near_axis_deg of a pixel axis, end_lock_along_tangent_off_axis "
+            "elsewhere) and across-strip fit uncertainty, at least "
             "the profiles' pixel locking (tip_across_floor_px); the end model's shared "
             "offset moves every frame's tip along its own tangent alike (in displacements "
             "it is b (t - t(0)); for the tip path it is each tip's own, as the offset "
             "changes with the tip's direction); theta_tip: the fit's end tangents from the "
-            "points' scatter plus the end-tangent model term; lengths also carry the scale term "
-            "q u(s) / s"
+            "points' scatter, the end-tangent model term "
+            "(end_tangent_model_rad_per_rad * |theta_tip|) and the start tangent's "
+            "departure from the reference axis beyond both their u; lengths also carry "
+            "the scale term q u(s) / s"
         ),
     }

@@ -767,7 +767,7 @@ def fit_shape(
     tip_mm: np.ndarray | None = None,
     knot_spacing_mm: float = 4.0,
     clamp_weight: float = 4.0,
-    max_turn_per_knot_rad: float = 1.2,
+    max_turn_per_knot_rad: float = 1.0,
     n_dense: int = 2001,
     sigma_mm: float | None = None,
 ) -> ShapeFit:
@@ -793,7 +793,16 @@ def fit_shape(
         relative to the others.
     max_turn_per_knot_rad : float
         Largest turn of the tangent within one knot interval: where the strip
-        curls tightly, knots are placed closer than ``knot_spacing_mm``.
+        curls tightly, knots are placed closer than ``knot_spacing_mm``. A cubic
+        over an interval that turns a lot, with a curvature that grows towards the
+        tip, over-turns the end tangent: fitted to the exact centerlines of the
+        validation sweep's curls (160 to 300 degrees), the tip tangent is 0.05 to
+        0.13 degree too far turned with 1.2 rad, 0.03 to 0.08 with 1.0 rad and under
+        0.015 with 0.6 rad; denser knots follow the points' noise more. On rendered
+        sweeps (8 to 12 series, layout drawn), theta_tip's RMS error with 1.0 rad
+        against 1.2 rad: 0.124 against 0.129 degree at 10 px/mm, 0.111 against 0.115
+        and 0.097 against 0.094 at 12.5 px/mm, 0.099 against 0.112 at 15 px/mm
+        (with 0.6 rad: 0.143 at 12.5 px/mm).
     n_dense : int
         Samples of the dense output grid.
     sigma_mm : float, optional

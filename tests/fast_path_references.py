@@ -172,7 +172,7 @@ def fit_shape_reference(
     tip_mm: np.ndarray | None = None,
     knot_spacing_mm: float = 4.0,
     clamp_weight: float = 4.0,
-    max_turn_per_knot_rad: float = 1.2,
+    max_turn_per_knot_rad: float = 1.0,
     n_dense: int = 2001,
     sigma_mm: float | None = None,
 ) -> ShapeFit:

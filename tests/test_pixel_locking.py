@@ -35,11 +35,16 @@ CLAMP_U_PX = 725.0
 
 
 def _noise_free_straight_strip(
-    blur_sigma_px: float, *, clamp_shift_px: float = 0.0, length_extra_px: float = 0.0
+    blur_sigma_px: float,
+    *,
+    clamp_shift_px: float = 0.0,
+    length_extra_px: float = 0.0,
+    clamp_angle_deg: float = 0.0,
 ):
     """A noise-free straight strip hanging from the clamp, rendered and measured:
     ``(spec, centerline, truth)``. ``clamp_shift_px`` moves the clamp across the
-    pixel grid, ``length_extra_px`` the end along it."""
+    pixel grid, ``length_extra_px`` the end along it; ``clamp_angle_deg`` turns the
+    strip (and its end face) off the vertical."""
     nominal = make_preset("sweep", n_frames=31, seed=1, dist_coeffs=())
     spec = dataclasses.replace(
         nominal,
@@ -47,6 +52,7 @@ def _noise_free_straight_strip(
         strip_length_mm=nominal.strip_length_mm
         + length_extra_px / nominal.scale_px_per_mm_sample_plane,
         theta_tip_deg=(0.0,),
+        clamp_angle_deg=clamp_angle_deg,
         blur_sigma_px=blur_sigma_px,
         noise_sigma=0.0,
         shot_noise_gain=0.0,
@@ -102,6 +108,51 @@ def test_the_end_locking_term_is_the_ends_own_swing_where_it_is_largest(blur_sig
     if blur_sigma_px <= 0.7:
         assert swing >= 0.75 * term
     assert swing > 0.005  # a real effect: the end's position follows the grid
+
+
+def _slanted_strip_end_errors_px(blur_sigma_px: float, angle_deg: float) -> np.ndarray:
+    """Along-strip errors (px) of a noise-free straight strip's tip, clamped
+    ``angle_deg`` off the vertical, over eight layouts: the clamp's column and the
+    end's position each over a pixel, in eighths (interleaved)."""
+    direction = np.array([np.sin(np.radians(angle_deg)), np.cos(np.radians(angle_deg))])
+    errors = []
+    for k in range(8):
+        _, line, truth = _noise_free_straight_strip(
+            blur_sigma_px,
+            clamp_shift_px=PHASES[k],
+            length_extra_px=PHASES[(3 * k) % 8],
+            clamp_angle_deg=angle_deg,
+        )
+        errors.append(float((line.tip_px - (truth.tip_u_px, truth.tip_v_px)) @ direction))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("blur_sigma_px", [0.7, 1.4])
+@pytest.mark.parametrize("angle_deg", [20.0, 30.0])
+def test_an_end_face_slanted_to_the_grid_locks_less(blur_sigma_px, angle_deg):
+    # An end face at an angle to the pixel rows crosses several pixel phases across
+    # the strip's width, which average out: the term off the axes bounds the swing
+    # there, and at a blur of 0.7 px the swing is well below the rows' (0.035 px).
+    swing = float(np.std(_slanted_strip_end_errors_px(blur_sigma_px, angle_deg)))
+    direction = np.array([np.sin(np.radians(angle_deg)), np.cos(np.radians(angle_deg))])
+    term = end_lock_px(blur_sigma_px, direction)
+    assert term < end_lock_px(blur_sigma_px)
+    assert swing <= 1.25 * term
+    if blur_sigma_px <= 0.7:
+        assert swing <= 0.5 * end_lock_px(blur_sigma_px)
+
+
+def test_the_end_locking_term_follows_the_tip_direction():
+    rows = end_lock_px(0.7)
+    # Within END_LOCK_NEAR_AXIS_DEG of either pixel axis, the rows' term; beyond, less.
+    for angle_deg in (0.0, 5.0, 85.0, 90.0, 180.0):
+        direction = np.array([np.sin(np.radians(angle_deg)), np.cos(np.radians(angle_deg))])
+        assert end_lock_px(0.7, direction) == rows
+    for angle_deg in (15.0, 45.0, 120.0, 250.0):
+        direction = np.array([np.sin(np.radians(angle_deg)), np.cos(np.radians(angle_deg))])
+        assert end_lock_px(0.7, direction) == pytest.approx(
+            max(full.END_LOCK_OFF_AXIS_FRACTION * rows, full.END_LOCK_OFF_AXIS_MIN_PX)
+        )
 
 
 @pytest.fixture(scope="module")

@@ -254,9 +254,11 @@ def test_the_end_is_carried_on_along_the_end_curvature(radius_mm: float) -> None
     # curvature: on a circular arc, the arc itself, to the spline's own curvature
     # error on exact points (0.6 % at R = 8 mm with 5 mm knots). So the end tangent is
     # that of a fit to the points all the way to the tip, within that error over the
-    # 0.5 mm (0.02 degrees at R = 8), and the end lands on the tip.
+    # 0.5 mm (0.02 degrees at R = 8), and the end lands on the tip. The two fits' knots
+    # differ too (the whole curve turns 0.06 rad more, and its knots are even in length
+    # plus turning): on exact points that moves the turn by up to 0.015 degrees more.
     assert fit.kappa_per_mm[-1] == pytest.approx(1.0 / radius_mm, rel=0.01)
-    assert fit.theta_tip_rad == pytest.approx(whole.theta_tip_rad, abs=math.radians(0.03))
+    assert fit.theta_tip_rad == pytest.approx(whole.theta_tip_rad, abs=math.radians(0.035))
     assert math.hypot(fit.x_mm[-1] - points[-1, 0], fit.y_mm[-1] - points[-1, 1]) < 1e-3
 
 
