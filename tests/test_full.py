@@ -93,16 +93,14 @@ FULL_LABELS = [
 
 #: Median U / median |error| every quantity stays under: a guard against the
 #: budget getting worse, not the target of 3, which none meets over these 8
-#: series. Their errors are smaller than the terms drawn once per series (the
-#: calibration, the reference frame's tip and the end's shared offset) in most
-#: series and larger in a few (the per-series block of ``ipmc validate``: the
-#: displacement's ratio from 1.7 to 9.7 between series of the same sweep), so U
-#: is large at the median; theta_tip's end-tangent term
-#: (``full.END_TANGENT_MODEL_RAD``) is the largest of what is missing over scales
-#: of 10 to 15 px/mm and drawn layouts, more than this layout at 12.5 px/mm needs.
-#: The displacement, the deflection and the chord angle carry the profiles' pixel
-#: locking at the ends (``full.PROFILE_LOCK_PX``), which small bends need (the
-#: paper preset's coverage was 0.82-0.89 without it).
+#: series with the preset's layout (3.5 to 5.3). Their largest terms are drawn once
+#: per series (the calibration's error; the reference tip's end locking, which with
+#: one layout for every series is one draw for the whole run), so 8 series give 8
+#: draws of them and the median is far from its expectation (``ipmc validate``'s
+#: per-series block: the displacement's ratio from 1.5 to 10 between series of the
+#: same sweep). The displacement, the deflection and the chord angle carry the
+#: profiles' pixel locking at the ends (``full.PROFILE_LOCK_PX``), which small bends
+#: need (the paper preset's coverage was 0.82-0.89 without it).
 RATIO_GUARD = 6.5
 
 
