@@ -235,7 +235,9 @@ def test_ctrl_c_keeps_the_rows_and_marks_the_run_interrupted(tmp_path, monkeypat
     images = [drawn_scene(2.0 * (i % 10)) for i in range(10)]
 
     class EndlessCamera:
-        """Loops over drawn frames at 100 fps; presses Ctrl-C after 15 frames."""
+        """Loops over drawn frames at 100 fps; presses Ctrl-C after 15 frames (and
+        gives out after 1000, so that a Ctrl-C that never arrives fails the test
+        rather than hanging it)."""
 
         def __init__(self) -> None:
             self.count = 0
@@ -246,6 +248,8 @@ def test_ctrl_c_keeps_the_rows_and_marks_the_run_interrupted(tmp_path, monkeypat
             self.count += 1
             if self.count == 15:
                 os.kill(os.getpid(), signal.SIGINT)
+            if self.count > 1000:
+                return False, None
             return True, images[self.count % 10].copy()
 
         def isOpened(self) -> bool:
@@ -256,8 +260,14 @@ def test_ctrl_c_keeps_the_rows_and_marks_the_run_interrupted(tmp_path, monkeypat
 
     camera = EndlessCamera()
     monkeypatch.setattr(metrology.live, "camera_capture", lambda index: camera)
+    # A process started in the background by a shell ignores SIGINT: Ctrl-C here is
+    # Python's KeyboardInterrupt, whatever the test runner inherited.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = tmp_path / "live"
-    code = main(["measure", "0", "--live", "--out", str(out)])
+    try:
+        code = main(["measure", "0", "--live", "--out", str(out)])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     captured = capsys.readouterr()
     assert code == 130
     assert "stopped by Ctrl-C" in captured.err
