@@ -667,10 +667,13 @@ ARC_END_MODEL_PX = 0.017
 #: with its own calibration, which does not enter an angle) what theta's errors need
 #: beyond the fit's own u grows with the bending: nothing below 90 degrees at 12.5
 #: and 15 px/mm, 2e-4 to 8e-4 rad per radian above. With this term and the start
-#: tangent's departure from the reference axis (:func:`start_departure_rad`), 93 to
-#: 98 % of theta's errors are within U in each pooled run and the median U is 3.0 to
-#: 3.7 times the median |error|. (A constant 1.7e-3 rad, what the tightest curls
-#: at 15 px/mm needed, doubled theta's U at small angles.)
+#: tangent's departure from the reference axis (:func:`start_departure_rad`), 91 to
+#: 98 % of theta's errors are within U in each of six pooled runs (12.5 px/mm: the
+#: presets' layout and two drawn; 15 px/mm: the presets' layout and drawn; 10 px/mm
+#: drawn) and the median U is 2.3 to 3.7 times the median |error|; it is the
+#: smallest that keeps every run at 0.9 (2.0e-4 gave 0.898 at 15 px/mm). (A
+#: constant 1.7e-3 rad, what the tightest curls at 15 px/mm needed, doubled theta's
+#: U at small angles.)
 END_TANGENT_PER_RAD = 2.5e-4
 
 
