@@ -703,6 +703,16 @@ def start_departure_rad(shape: ShapeFit, reference: FullReference) -> float:
     return math.sqrt(excess) if excess > 0 else 0.0
 
 
+def theta_model_rad(shape: ShapeFit, reference: FullReference) -> float:
+    """theta_tip's model terms beside the fit's own u (rad), in quadrature: the end
+    tangents' (:func:`end_tangent_model_rad`) and the start tangent's departure from
+    the reference axis (:func:`start_departure_rad`), in the first-order budget and
+    the Monte Carlo alike."""
+    return math.hypot(
+        end_tangent_model_rad(shape.theta_tip_rad), start_departure_rad(shape, reference)
+    )
+
+
 #: Pixel locking of the profile centres, px: a straight strip's centres are off
 #: by an amount that swings with where its edges fall on the pixel grid. Rendered
 #: noise-free, clamped vertical at eight sub-pixel positions, the standard deviation
@@ -1338,11 +1348,7 @@ def measure_full_frame(
     except MetrologyError as error:
         return _missing("centerline_failed", str(error))
     calibration = _calibration_spread(reference, centerline, s)
-    u_theta = math.hypot(
-        shape.u_theta_tip_rad,
-        end_tangent_model_rad(shape.theta_tip_rad),
-        start_departure_rad(shape, reference),
-    )
+    u_theta = math.hypot(shape.u_theta_tip_rad, theta_model_rad(shape, reference))
     u_kappa_max = shape.u_max_curvature_per_mm
 
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
@@ -1732,9 +1738,7 @@ def monte_carlo_uncertainties(
     chol0 = np.linalg.cholesky(cov0 + 1e-18 * np.eye(2))
     tip_normal = np.array([tangent[1], -tangent[0]])
     lock_extra = math.sqrt(max((PROFILE_LOCK_PX / s) ** 2 - shape.u_tip_across_mm**2, 0.0))
-    u_theta_model = math.hypot(
-        end_tangent_model_rad(shape.theta_tip_rad), start_departure_rad(shape, reference)
-    )
+    u_theta_model = theta_model_rad(shape, reference)
     draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
     for _ in range(n_samples):
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
