@@ -32,14 +32,17 @@ if TYPE_CHECKING:
 __all__ = [
     "ANGLE_BANDS",
     "TARGETS",
+    "HonestyInterval",
     "QuantityErrors",
     "ValidationReport",
     "check_targets",
     "evaluate",
+    "format_series_intervals",
     "format_series_table",
     "format_validation_table",
     "pool_quantities",
     "run_validation",
+    "series_intervals",
     "sub_pixel_geometry",
     "with_sub_pixel_geometry",
 ]
@@ -154,6 +157,9 @@ class ValidationReport:
         Each series' own quantities, in series order (one list when ``series`` is 1).
     seeds : list of int
         Scene and calibration seed of each series.
+    intervals : list of HonestyInterval
+        The pooled checks' intervals over resampled series (:func:`series_intervals`;
+        empty for one series).
     """
 
     quantities: list[QuantityErrors]
@@ -164,6 +170,7 @@ class ValidationReport:
     series: int = 1
     per_series: list[list[QuantityErrors]] = field(default_factory=list)
     seeds: list[int] = field(default_factory=list)
+    intervals: list[HonestyInterval] = field(default_factory=list)
 
 
 def _read(path: Path) -> dict[str, np.ndarray]:
@@ -371,6 +378,209 @@ def format_series_table(
     for label, i in names:
         row = "".join(cell(quantities[i]) for quantities in per_series)
         lines.append(f"{label:<24}" + row + cell(pooled[(label, "full")]))
+    return "\n".join(lines)
+
+
+#: Resamples of the series behind the honesty checks' intervals (:func:`series_intervals`).
+BOOTSTRAP_RESAMPLES = 2000
+
+#: Central share of the resampled checks that an interval holds.
+BOOTSTRAP_CONFIDENCE = 0.90
+
+
+@dataclass(frozen=True)
+class HonestyInterval:
+    """How far a pooled honesty check moves when other series are drawn.
+
+    Attributes
+    ----------
+    label : str
+        The quantity.
+    coverage : float
+        The pooled share ``|error| <= U``.
+    coverage_interval : (float, float)
+        Its :data:`BOOTSTRAP_CONFIDENCE` interval over series resampled with
+        replacement.
+    u_ratio : float
+        The pooled median U over the median ``|error|``.
+    u_ratio_interval : (float, float)
+        Its interval likewise.
+    frame_ratio : float
+        The median over frames of each frame's own ``U / |error|`` (the reference
+        frame's displacement, 0 with a U of 0, left out). For an exact u and a
+        Gaussian error both ratios are 2.97 while u is alike in every frame; as u
+        varies between frames the pooled ratio grows (3.26 for an exact u spread
+        evenly in log over a factor of 10), this one does not.
+    frame_ratio_interval : (float, float)
+        Its interval likewise.
+    """
+
+    label: str
+    coverage: float
+    coverage_interval: tuple[float, float]
+    u_ratio: float
+    u_ratio_interval: tuple[float, float]
+    frame_ratio: float = math.nan
+    frame_ratio_interval: tuple[float, float] = (math.nan, math.nan)
+
+
+def _weighted_median(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """np.median of ``values`` with value j repeated ``counts[b, j]`` times, per row b.
+
+    ``values`` sorted ascending, (N,); ``counts`` (B, N) non-negative integers.
+    """
+    cumulative = np.cumsum(counts, axis=1)
+    total = cumulative[:, -1]
+    # The 1-based positions of the middle one or two of the repeated values.
+    lower, upper = (total + 1) // 2, total // 2 + 1
+
+    def at(position: np.ndarray) -> np.ndarray:
+        return values[np.sum(cumulative < position[:, None], axis=1)]
+
+    return 0.5 * (at(lower) + at(upper))
+
+
+class _PooledChecks:
+    """The pooled share ``|error| <= U`` and median U / median ``|error|`` of any
+    multiset of series, for many at once (each a row of series indices)."""
+
+    def __init__(self, parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.n_series = len(parts)
+        series = np.concatenate([np.full(e.size, k) for k, (e, _) in enumerate(parts)])
+        errors = np.concatenate([e for e, _ in parts])
+        expanded = np.concatenate([u for _, u in parts])
+        self._within = np.array([np.sum(e <= u) for e, u in parts], float)
+        self._sizes = np.array([e.size for e, _ in parts], float)
+        by_error, by_u = np.argsort(errors, kind="stable"), np.argsort(expanded, kind="stable")
+        self._errors, self._error_series = errors[by_error], series[by_error]
+        self._expanded, self._u_series = expanded[by_u], series[by_u]
+        kept = ~((expanded == 0) & (errors == 0))
+        with np.errstate(divide="ignore"):
+            ratios = expanded[kept] / errors[kept]
+        by_ratio = np.argsort(ratios, kind="stable")
+        self._ratios, self._ratio_series = ratios[by_ratio], series[kept][by_ratio]
+
+    def __call__(self, indices: np.ndarray, axis: int = -1) -> np.ndarray:
+        rows = np.moveaxis(np.asarray(indices, int), axis, -1)
+        shape = rows.shape[:-1]
+        rows = rows.reshape(-1, rows.shape[-1])
+        counts = np.zeros((rows.shape[0], self.n_series))
+        np.add.at(counts, (np.arange(rows.shape[0])[:, None], rows), 1.0)
+        coverage = (counts @ self._within) / (counts @ self._sizes)
+        median_error = _weighted_median(self._errors, counts[:, self._error_series])
+        median_u = _weighted_median(self._expanded, counts[:, self._u_series])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(median_error > 0, median_u / median_error, np.inf)
+        frame_ratio = _weighted_median(self._ratios, counts[:, self._ratio_series])
+        return np.stack([coverage, ratio, frame_ratio]).reshape((3, *shape))
+
+
+def series_intervals(
+    per_series: Sequence[Sequence[QuantityErrors]],
+    *,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    confidence: float = BOOTSTRAP_CONFIDENCE,
+    seed: int = 0,
+) -> list[HonestyInterval]:
+    """Intervals of the pooled coverage and U / |error| ratio, by resampling series.
+
+    The terms of U drawn once per series (the calibration, the reference frame,
+    the end's shared offsets) make a series' frames err together, so the pooled
+    checks rest on as many draws of those terms as there are series, not on the
+    number of frames. Drawing whole series with replacement (a percentile
+    bootstrap, :func:`scipy.stats.bootstrap`) shows how far the checks would move
+    with other series of the same scene. A resampled check cannot go beyond what
+    the series show: where every series has its errors within U, the coverage's
+    interval ends at 1 whatever the true share; the ratio's held an exact u's
+    2.97 in 55 of 60 runs of 16 rendered-like series (``tests/test_validate_intervals.py``).
+
+    Parameters
+    ----------
+    per_series : sequence of sequences of QuantityErrors
+        Each series' quantities, as for :func:`pool_quantities`; at least two series.
+    n_resamples : int
+    confidence : float
+        Central share of the resampled checks each interval holds.
+    seed : int
+        Seed of the resampling.
+
+    Returns
+    -------
+    list of HonestyInterval
+        One per ``full``-mode quantity with U, sorted by label.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two series.
+    """
+    from scipy.stats import bootstrap
+
+    if len(per_series) < 2:
+        raise ValueError(f"series_intervals: needs two series or more, got {len(per_series)}")
+    pooled = pool_quantities(per_series)
+    intervals = []
+    for i, q in sorted(enumerate(pooled), key=lambda item: item[1].label):
+        if q.mode != "full" or q.expanded_u is None:
+            continue
+        parts = []
+        for quantities in per_series:
+            part = quantities[i]
+            finite = np.isfinite(part.error)
+            parts.append((np.abs(part.error[finite]), part.expanded_u[finite]))
+        checks = _PooledChecks(parts)
+        every = np.arange(len(parts))
+        point = checks(every[None, :])[:, 0]
+        result = bootstrap(
+            (every,),
+            checks,
+            vectorized=True,
+            n_resamples=n_resamples,
+            batch=500,
+            confidence_level=confidence,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+        low, high = result.confidence_interval
+        intervals.append(
+            HonestyInterval(
+                q.label,
+                float(point[0]),
+                (float(low[0]), float(high[0])),
+                float(point[1]),
+                (float(low[1]), float(high[1])),
+                float(point[2]),
+                (float(low[2]), float(high[2])),
+            )
+        )
+    return intervals
+
+
+def format_series_intervals(intervals: Sequence[HonestyInterval], n_series: int) -> str:
+    """The table of :func:`series_intervals`."""
+    lines = [
+        f"resampling the {n_series} series (bootstrap, {BOOTSTRAP_RESAMPLES} draws with "
+        f"replacement): {100 * BOOTSTRAP_CONFIDENCE:.0f} % intervals of the pooled checks "
+        "(full mode)",
+        f"{'quantity':<24}{'|e|<=U':>8}{'interval':>16}{'U/|e|':>8}{'interval':>14}"
+        f"{'per frame':>11}{'interval':>14}",
+        "-" * 95,
+    ]
+    for item in intervals:
+        low, high = item.coverage_interval
+        ratio_low, ratio_high = item.u_ratio_interval
+        lines.append(
+            f"{item.label:<24}{100 * item.coverage:>7.1f}%"
+            f"{f'{100 * low:.1f}-{100 * high:.1f} %':>16}"
+            f"{item.u_ratio:>8.2f}{f'{ratio_low:.2f}-{ratio_high:.2f}':>14}"
+            f"{item.frame_ratio:>11.2f}"
+            f"{f'{item.frame_ratio_interval[0]:.2f}-{item.frame_ratio_interval[1]:.2f}':>14}"
+        )
+    lines.append(
+        "U/|e|: median U over median |error| of the pooled frames; per frame: the median "
+        "of each frame's U / |error| (2.97 both for an exact u alike in every frame; the "
+        "first grows as u varies between frames, the second does not)"
+    )
     return "\n".join(lines)
 
 
@@ -590,11 +800,16 @@ def run_validation(
             f"{geometry}, {camera}\n"
         )
     table = heading + table
+    intervals: list[HonestyInterval] = []
     if series > 1:
+        intervals = series_intervals(per_series)
         table += "\n\n" + format_series_table(per_series, seeds)
+        table += "\n\n" + format_series_intervals(intervals, series)
     (out_dir / "validation.txt").write_text(table + "\n")
     figure = plot_errors(quantities, out_dir / "errors.png", join=series == 1) if plot else None
-    return ValidationReport(quantities, checks, table, out_dir, figure, series, per_series, seeds)
+    return ValidationReport(
+        quantities, checks, table, out_dir, figure, series, per_series, seeds, intervals
+    )
 
 
 def sub_pixel_geometry(seed: int) -> tuple[float, float, float]:

@@ -128,6 +128,12 @@ def test_two_series_are_pooled_for_the_table_and_checks(two_series):
     pooled = pool_quantities(report.per_series)
     np.testing.assert_array_equal(pooled[0].error, report.quantities[0].error)
     assert report.checks == check_targets(report.quantities)
+    # The checks' intervals over resampled series, one per full-mode quantity with U.
+    assert {i.label for i in report.intervals} == {
+        q.label for q in report.quantities if q.mode == "full" and q.expanded_u is not None
+    }
+    text = (report.out_dir / "validation.txt").read_text()
+    assert "resampling the 2 series" in text
     assert "2 series pooled, 10 frames" in report.table and "seeds 0..1" in report.table
     assert "per series (full mode)" in report.table
     assert report.table + "\n" == (report.out_dir / "validation.txt").read_text()
