@@ -673,6 +673,7 @@ def _register_validate(subparsers) -> None:
             "  ipmc validate --preset sweep --frames 61 --scale-px-per-mm 15\n"
             "  ipmc validate --series 8\n"
             "  ipmc validate --series 12 --draw-geometry\n"
+            "  ipmc validate --series 12 --video\n"
             "renders the scene, calibrates its camera from rendered checkerboard views,\n"
             "measures in paper and full mode, prints errors per quantity and per band of\n"
             "bending angle with the targets, and writes DIR/validation.txt and errors.png"
@@ -724,6 +725,13 @@ def _register_validate(subparsers) -> None:
         "end's pixel locking) are drawn per series too; by default every series has the "
         "preset's layout",
     )
+    parser.add_argument(
+        "--video",
+        action="store_true",
+        help="write each series' scene as an MP4 (mp4v) and measure the video, so that "
+        "the lossy compression's errors are in what U is checked against; by default the "
+        "frames are PNG",
+    )
     parser.set_defaults(func=_run_validate)
 
 
@@ -752,6 +760,7 @@ def _run_validate(args: argparse.Namespace) -> int:
             calibration_views=args.calibration_views,
             overwrite=args.overwrite,
             draw_geometry=args.draw_geometry,
+            video=args.video,
             on_step=step,
             on_frame=lambda: bar.update(),
         )

@@ -702,6 +702,7 @@ def run_validation(
     plot: bool = True,
     overwrite: bool = False,
     draw_geometry: bool = False,
+    video: bool = False,
 ) -> ValidationReport:
     """Render a preset, calibrate its camera, measure both modes, compare with the truth.
 
@@ -738,6 +739,10 @@ def run_validation(
         (:func:`sub_pixel_geometry`): the clamp's column, the strip's length and
         the camera's distance, so that errors that follow the pixel grid's phase
         are drawn per series too. By default every series has the preset's layout.
+    video : bool
+        Write each series' scene as ``scene.mp4`` (mp4v, lossy) instead of PNG
+        frames and measure the video, so that the compression's errors are in
+        what U is checked against.
 
     Returns
     -------
@@ -771,6 +776,7 @@ def run_validation(
             step=lambda description, total, prefix=prefix: step(prefix + description, total),
             tick=tick,
             draw_geometry=draw_geometry,
+            video=video,
         )
         per_series.append(quantities)
     quantities = pool_quantities(per_series)
@@ -780,6 +786,8 @@ def run_validation(
         f"{spec.image_width_px}x{spec.image_height_px} px, "
         f"{spec.fx_px / spec.distance_mm:.2f} px/mm at the strip"
     )
+    if video:
+        geometry += ", frames as MP4 (mp4v)"
     if series == 1:
         heading = (
             f"validation on '{preset}': {spec.n_frames} frames, {geometry}, "
@@ -889,6 +897,7 @@ def _validate_series(
     step: Callable[[str, int | None], None],
     tick: Callable[[], None],
     draw_geometry: bool = False,
+    video: bool = False,
 ) -> tuple[SceneSpec, Path, list[QuantityErrors]]:
     """One series into ``folder``: render, calibrate (seed ``seed``), measure, evaluate.
 
@@ -906,14 +915,14 @@ def _validate_series(
     if draw_geometry:
         spec = with_sub_pixel_geometry(spec)
     step(f"render {preset}", spec.n_frames)
-    scene = write_scene(spec, folder / "scene", progress=lambda done, total: tick())
+    scene = write_scene(spec, folder / "scene", video=video, progress=lambda done, total: tick())
     if camera_path is None:
         step("calibrate", None)
         camera_path = calibrate_scene_camera(
             spec, folder / "calibration", n_views=calibration_views, seed=seed
         )
     camera = load_camera_model(camera_path)
-    source = open_frames(scene.folder, fps=spec.fps)
+    source = open_frames(scene.video if video else scene.folder, fps=spec.fps)
     settings = MeasureSettings(
         mode="both",
         full=FullParameters(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -177,3 +178,20 @@ def test_drawn_geometry_moves_the_clamp_the_strips_end_and_the_camera(tmp_path):
         scale = nominal.fx_px / nominal.distance_mm
         assert scene["strip_length_mm"] == pytest.approx(nominal.strip_length_mm + extra / scale)
         assert scene["distance_mm"] == pytest.approx(nominal.distance_mm * factor)
+
+
+def test_video_validation_measures_the_compressed_scene(tmp_path, capsys):
+    # --video: the scene is written as an MP4 (lossy) and the video measured, so the
+    # compression's errors are in what U is checked against.
+    out = tmp_path / "validation"
+    options = ["validate", "--frames", "4", "--calibration-views", "10", "--out", str(out)]
+    assert main([*options, "--video"]) == 0
+    assert "frames as MP4 (mp4v)" in capsys.readouterr().out
+    scene = out / "scene"
+    assert (scene / "scene.mp4").is_file() and not list(scene.glob("*.png"))
+    run = json.loads((out / "measured" / "run.json").read_text())
+    assert run["source"]["kind"] == "video" and run["source"]["frame_count"] == 4
+    lines = (out / "validation.txt").read_text().splitlines()
+    theta = next(line for line in lines if line.startswith("theta_tip (deg)"))
+    assert "miss" not in theta  # every frame measured
+    assert math.isfinite(float(theta.split()[-4]))  # the RMS over all frames
