@@ -658,6 +658,21 @@ END_FRAME_PX = 0.018
 ARC_END_MODEL_PX = 0.017
 
 
+#: The tip's along-strip noise is at least this many times the body points' residual
+#: scatter about the fit (``ShapeFit.noise_sigma_mm``). The end is one edge, read
+#: across the march from the body's darkness to the paper's; a profile centre is the
+#: centroid of a strip's darkness, set by its two edges, so an edge's position noise
+#: is about sqrt(2) times a centre's. The crossing's own estimate (the body's
+#: darkness noise over the slope at the crossing, :func:`metrology.centerline`'s
+#: ``u_tip_along_px``) takes its noise from the differences of neighbouring
+#: profiles, which share pixels: on the rendered sweep it was 0.0035 px against a
+#: scatter of the tip over noise seeds of 0.018-0.023 px, where sqrt(2) times the
+#: points' residual scatter (0.0138 px) is 0.0195 px. On MP4 (mp4v) frames the
+#: residual scatter doubles (0.0265 px) with the compression's errors, and over 16
+#: rendered sweeps the lengths' coverage went from 0.75-0.88 to 0.90-0.95 with it.
+END_NOISE_PER_POINT_SCATTER = math.sqrt(2.0)
+
+
 #: theta_tip's end-tangent model term, rad per radian of theta_tip. A spline's end
 #: tangents amplify the centerline points' small shape-dependent biases (hundredths
 #: of a pixel), which the residual scatter behind the fit's own u does not show, and
@@ -1354,7 +1369,11 @@ def measure_full_frame(
     tip = np.array([shape.x_mm[-1], shape.y_mm[-1]])
     tangent = np.array([math.sin(shape.phi_rad[-1]), math.cos(shape.phi_rad[-1])])
     normal = np.array([tangent[1], -tangent[0]])
-    u_along_mm = centerline.u_tip_along_px / s
+    # The end's noise: the crossing's own estimate, or an edge's share of the body
+    # points' scatter where that is larger (END_NOISE_PER_POINT_SCATTER).
+    u_along_mm = max(
+        centerline.u_tip_along_px / s, END_NOISE_PER_POINT_SCATTER * shape.noise_sigma_mm
+    )
     u_across_mm = max(shape.u_tip_across_mm, PROFILE_LOCK_PX / s)
     # Per-frame part (noise, fit, calibration, the shape-dependent end model along
     # the tip's tangent); the end model's common offset and the clamp's position are

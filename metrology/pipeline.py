@@ -30,6 +30,7 @@ from metrology.full import (
     END_COMMON_PX,
     END_FRAME_PX,
     END_LOCK_NEAR_AXIS_DEG,
+    END_NOISE_PER_POINT_SCATTER,
     END_SHARED_PX,
     END_TANGENT_PER_RAD,
     FULL_QUANTITIES,
@@ -744,11 +745,14 @@ def uncertainty_budget_record(reference: FullReference, *, blur_sigma_px: float)
             "arc_length": ARC_END_MODEL_PX,
             "arc_length_with_end_lock": arc_end_px(blur_sigma_px),
         },
+        "end_noise_per_point_scatter": END_NOISE_PER_POINT_SCATTER,
         "end_tangent_model_rad_per_rad": END_TANGENT_PER_RAD,
         "tip_across_floor_px": PROFILE_LOCK_PX,
         "reference_axis_deg": float(np.degrees(reference.u_phi0_rad)),
         "per_frame": (
-            "tip: along-strip end localisation (noise of the half-darkness crossing plus "
+            "tip: along-strip end localisation (noise of the half-darkness crossing, at "
+            "least end_noise_per_point_scatter times the body points' residual scatter "
+            "about the fit, plus "
             "the end model's per-frame part and the end's pixel locking: "
             "end_lock_along_tangent where the tip's tangent lies within "
             "end_lock_near_axis_deg of a pixel axis, end_lock_along_tangent_off_axis "

@@ -358,10 +358,10 @@ def test_rendered_thickness_and_background(measured: tuple[SceneSpec, list]) -> 
 
 
 def test_rendered_tip_uncertainty_covers_the_error(measured: tuple[SceneSpec, list]) -> None:
-    # The tip's along-strip budget in full mode is the crossing's noise (a floor of
-    # 0.005 px here: it underestimates, the darkness samples 0.25 px apart being
-    # correlated) combined with the end model's terms and the end's pixel locking,
-    # which carry the error.
+    # The crossing's own noise (a floor of 0.005 px here: it underestimates, the
+    # darkness samples 0.25 px apart being correlated; full mode takes at least sqrt(2)
+    # times the points' scatter instead, tests/test_full.py) combined with the end
+    # model's terms and the end's pixel locking, which carry the error.
     from metrology.full import END_COMMON_PX, END_SHARED_PX, end_frame_px
 
     spec, frames = measured

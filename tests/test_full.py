@@ -282,3 +282,43 @@ def test_a_camera_model_of_another_image_size_is_refused(pinhole_scene):
             parameters=dataclasses.replace(parameters, crop_origin_px=(150, 0), cropped=True),
             camera=model,
         )
+
+
+@pytest.mark.parametrize("noise_sigma", [1.0, 4.0])
+def test_the_tips_along_u_follows_the_image_noise(noise_sigma):
+    # The sweep's frame at 120 degrees under 12 noise seeds, with the true camera: the
+    # tip's scatter along its tangent over the seeds is the end's noise. The crossing's
+    # own estimate (the body's darkness noise from differences of neighbouring
+    # profiles, which share pixels) is half of it; the end's u, at least sqrt(2) times
+    # the body points' residual scatter (END_NOISE_PER_POINT_SCATTER), covers it at the
+    # preset's read noise and at four times it. 12 seeds give a standard deviation to
+    # about 21 %; measured 0.71-0.76 u, the crossing's 2.0-2.1 times its own.
+    along, u_end, u_crossing = [], [], []
+    for seed in range(1, 13):
+        spec = make_preset("sweep", n_frames=31, seed=seed, noise_sigma=noise_sigma)
+        background = render_background(spec)
+        parameters = FullParameters(
+            circle_offset_mm=spec.background_offset_mm,
+            camera_distance_mm=spec.distance_mm,
+            blur_sigma_px=spec.blur_sigma_px,
+        )
+        reference = full_reference(
+            render_frame(spec, 0, background=background)[0],
+            parameters=parameters,
+            camera=scene_camera_model(spec),
+        )
+        image, truth = render_frame(spec, 12, background=background)
+        result = measure_full_frame(image, reference, parameters=parameters)
+        s = reference.scale.scale_px_per_mm
+        error = np.array(
+            [
+                result.values["tip_x_mm"] - truth.tip_x_mm,
+                result.values["tip_y_mm"] - truth.tip_y_mm,
+            ]
+        )
+        along.append(float(error @ result.tip_tangent) * s)
+        u_end.append(result.u_tip_along_mm * s)
+        u_crossing.append(result.centerline.u_tip_along_px)
+    scatter = float(np.std(along, ddof=1))
+    assert 0.45 * np.mean(u_end) < scatter < 1.3 * np.mean(u_end)
+    assert scatter > 1.5 * np.mean(u_crossing)
