@@ -153,6 +153,8 @@ class FullReference:
         (:mod:`metrology.calibration_terms`).
     tip0_draws_mm : (K, 2) ndarray or None
         T(0)'s tip point under each drawn lens.
+    phi0_draws_rad : (K,) ndarray or None
+        The reference axis under each drawn lens (:func:`axis_under_draws`).
     length0_mm : float
         The reference strip's arc length: a frame whose strip is much longer or
         shorter is flagged (the strip does not stretch).
@@ -180,6 +182,7 @@ class FullReference:
     tip0_tangent: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0]))
     calibration_draws: CalibrationDraws | None = field(default=None, repr=False)
     tip0_draws_mm: np.ndarray | None = field(default=None, repr=False)
+    phi0_draws_rad: np.ndarray | None = field(default=None, repr=False)
     plane_converter: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
     length0_mm: float = 0.0
     axis_method: str = "spline"
@@ -835,18 +838,21 @@ AXIS_STRETCH_TURN_RAD = math.radians(1.0)
 #: spline's own tangent at C is as good.
 AXIS_MIN_STRETCH_KNOTS = 2.0
 
-#: The axis's model term, rad: how far the axis is off for the components it
-#: splits the displacement into (a bias the same for a whole series). Against
-#: rendered truth (``benchmarks.error_budget``) the parabola's tangent of a strip
-#: clamped vertical is off the true vertical by 8.9e-5 rad in every seed (7.6e-5
-#: with the sub-pixel layout drawn per seed), but the components see less. An axis
-#: error turns both components alike (axial by +delta x deflection, the deflection
-#: by -delta x axial), so the turn is fitted to both at once: -2.2e-5 rad clamped
-#: vertical, +6.2e-5 with the layout drawn and -6.0e-5 over clamp angles of -6 to 6
-#: degrees; the largest is taken. (Fitted to one component at a time, biases that
-#: project onto only that one give figures that disagree, so they are not an axis
-#: error.)
-AXIS_MODEL_RAD = 6.2e-5
+#: The axis's model term, rad: how far the reference axis is off, the same for a
+#: whole series. A straight strip along the pixel columns has its profile centres'
+#: pixel locking along its whole length, and where its edges fall on the grid turns
+#: the fitted axis: measured with the scene's true camera on the reference frames of
+#: 48 rendered series with the sub-pixel layout drawn (``ipmc validate --series 48
+#: --draw-geometry --seed 100``), the axis is off the true vertical by 1.25e-4 rad
+#: RMS (mean 1.2e-5), against a parabola u of about 1.3e-5; with the presets' layout
+#: it is one draw, 9.2e-5 in every seed. The components see the whole of it: fitted
+#: per series to the axial error against the deflection and the deflection's
+#: against the axial component (an axis turned by delta moves them by +delta x
+#: deflection and -delta x axial), the turn is 1.7e-4 rad RMS over 12 of those
+#: series with their calibrated cameras. (Measured as the mean over noise seeds,
+#: ``benchmarks.error_budget``, the per-layout turns averaged out to 6.2e-5, the
+#: term before.)
+AXIS_MODEL_RAD = 1.25e-4
 
 
 @dataclass(frozen=True)
@@ -948,6 +954,52 @@ def reference_axis(body_mm: np.ndarray, shape: ShapeFit, knot_spacing_mm: float)
         offset_mm=float(coefficients[0]),
         u_offset_mm=math.sqrt(max(float(covariance[0, 0]), 0.0)),
     )
+
+
+def axis_under_draws(
+    body_draws_mm: np.ndarray, body_mm: np.ndarray, axis: ReferenceAxis, knot_spacing_mm: float
+) -> np.ndarray:
+    """The reference axis under each lens drawn from the calibration (rad).
+
+    A lens that undistorts the reference strip's points a little differently turns
+    the line they lie on, and with it the axis the displacement is split along.
+    The axis's fit is repeated on each drawn lens's points: the parabola of
+    :func:`reference_axis` over the same stretch, or, for an axis from the
+    spline, a line through the points within one knot spacing of C. Each drawn
+    axis is the nominal one turned by the difference of the two fits' slopes.
+
+    Parameters
+    ----------
+    body_draws_mm : (K, N, 2) ndarray
+        The reference centerline under each drawn lens, C first.
+    body_mm : (N, 2) ndarray
+        The same under the nominal lens.
+    axis : ReferenceAxis
+        The nominal axis.
+    knot_spacing_mm : float
+
+    Returns
+    -------
+    (K,) ndarray
+    """
+    body = np.asarray(body_mm, float)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(body, axis=0).T))])
+    if axis.method == "parabola":
+        reach, degree = axis.stretch_mm, 2
+    else:
+        reach, degree = knot_spacing_mm, 1
+    keep = (arc > 0) & (arc <= reach)
+    if keep.sum() <= degree + 1:
+        return np.full(body_draws_mm.shape[0], axis.phi0_rad)
+    direction = np.array([math.sin(axis.phi0_rad), math.cos(axis.phi0_rad)])
+    normal = np.array([direction[1], -direction[0]])
+    along = body[keep] @ direction
+    design = np.vander(along, degree + 1, increasing=True)
+    # across = design @ c for the nominal points (column 0) and every draw's.
+    across = np.column_stack([body[keep] @ normal, (body_draws_mm[:, keep, :] @ normal).T])
+    coefficients, *_ = np.linalg.lstsq(design, across, rcond=None)
+    slopes = coefficients[1]
+    return axis.phi0_rad + np.arctan(slopes[1:]) - np.arctan(slopes[0])
 
 
 #: Largest relative change of the arc length from the reference frame's before a
@@ -1189,9 +1241,13 @@ def _reference_at_clamp(
     result = measure_full_frame(image, partial_reference, parameters=parameters)
     if result.shape is None:
         raise MetrologyError(f"{frame_name}: {result.message}")
-    axis = reference_axis(
-        result.body_mm, result.shape, _knot_spacing_mm(parameters, scale.scale_px_per_mm)
-    )
+    knot_spacing_mm = _knot_spacing_mm(parameters, scale.scale_px_per_mm)
+    axis = reference_axis(result.body_mm, result.shape, knot_spacing_mm)
+    phi0_draws = None
+    if draws is not None:
+        body_draws = draws.to_mm(result.centerline.points_px, scale.scale_px_per_mm)
+        body_draws[:, 0, :] = 0.0  # C under each lens, as the nominal body's
+        phi0_draws = axis_under_draws(body_draws, result.body_mm, axis, knot_spacing_mm)
     return replace(
         partial_reference,
         length0_mm=float(result.shape.length_mm),
@@ -1209,6 +1265,7 @@ def _reference_at_clamp(
             if draws is None
             else draws.to_mm(result.centerline.tip_px, scale.scale_px_per_mm)[:, 0, :]
         ),
+        phi0_draws_rad=phi0_draws,
     )
 
 
@@ -1412,13 +1469,17 @@ def measure_full_frame(
     is_reference = reference.length0_mm > 0 and np.array_equal(tip, reference.tip0_mm)
     # The shared end offset b moves T by b t and T(0) by b t(0).
     shared_step = tangent - reference.tip0_tangent
-    displacement_cov = (
+    local_displacement_cov = (
         np.zeros((2, 2))
         if is_reference
         else tip_cov + reference.tip0_cov_mm2 + u_shared**2 * np.outer(shared_step, shared_step)
     )
-    if calibration is not None and "displacement_cov" in calibration and not is_reference:
-        displacement_cov = displacement_cov + calibration["displacement_cov"]
+    calibration_displacement_cov = (
+        calibration["displacement_cov"]
+        if calibration is not None and "displacement_cov" in calibration and not is_reference
+        else np.zeros((2, 2))
+    )
+    displacement_cov = local_displacement_cov + calibration_displacement_cov
     length = float(np.hypot(*displacement))
     if length > 0:
         direction = displacement / length
@@ -1433,11 +1494,23 @@ def measure_full_frame(
     axis_normal = np.array([math.cos(phi0), -math.sin(phi0)])
     deflection = float(displacement @ axis_normal)
     axial = float(displacement @ axis)
+    # The calibration's share: under each drawn lens, that lens's displacement split
+    # along that lens's axis where the axis was drawn too; else the nominal axis.
+    if calibration is not None and "u_deflection" in calibration and not is_reference:
+        calibration_deflection2 = calibration["u_deflection"] ** 2
+        calibration_axial2 = calibration["u_axial"] ** 2
+    else:
+        calibration_deflection2 = float(axis_normal @ calibration_displacement_cov @ axis_normal)
+        calibration_axial2 = float(axis @ calibration_displacement_cov @ axis)
     u_deflection = math.sqrt(
-        float(axis_normal @ displacement_cov @ axis_normal) + (axial * reference.u_phi0_rad) ** 2
+        float(axis_normal @ local_displacement_cov @ axis_normal)
+        + calibration_deflection2
+        + (axial * reference.u_phi0_rad) ** 2
     )
     u_axial = math.sqrt(
-        float(axis @ displacement_cov @ axis) + (deflection * reference.u_phi0_rad) ** 2
+        float(axis @ local_displacement_cov @ axis)
+        + calibration_axial2
+        + (deflection * reference.u_phi0_rad) ** 2
     )
     values["deflection_mm"], values["deflection_mm_u"] = (
         deflection,
@@ -1552,7 +1625,16 @@ def _calibration_spread(
         "tips": tips,
     }
     if reference.tip0_draws_mm is not None:
-        spread["displacement_cov"] = np.cov((tips - reference.tip0_draws_mm).T)
+        displacements = tips - reference.tip0_draws_mm
+        spread["displacement_cov"] = np.cov(displacements.T)
+        if reference.phi0_draws_rad is not None:
+            # Each lens turns the axis too (axis_under_draws): the components under
+            # each lens split that lens's displacement along that lens's axis.
+            phi = reference.phi0_draws_rad
+            along = displacements[:, 0] * np.sin(phi) + displacements[:, 1] * np.cos(phi)
+            across = displacements[:, 0] * np.cos(phi) - displacements[:, 1] * np.sin(phi)
+            spread["u_deflection"] = float(np.std(across, ddof=1))
+            spread["u_axial"] = float(np.std(along, ddof=1))
         gammas = [_gamma_deg(t0, t) for t0, t in zip(reference.tip0_draws_mm, tips, strict=True)]
         spread["u_chord_deg"] = float(np.std(gammas, ddof=1))
     return spread
@@ -1792,7 +1874,7 @@ def monte_carlo_uncertainties(
         values = _shape_quantities(
             sample,
             tip0 * ratio,
-            reference.phi0_rad,
+            reference.phi0_rad + reference.u_phi0_rad * rng.standard_normal(),
             tip_offset=(common + locking) * ratio,
             # The arc length's end model replaces the tip's (per frame and shared):
             # its own measured bias, not the tip's along-strip offsets.
