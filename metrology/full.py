@@ -844,8 +844,10 @@ AXIS_MIN_STRETCH_KNOTS = 2.0
 #: the fitted axis: measured with the scene's true camera on the reference frames of
 #: 48 rendered series with the sub-pixel layout drawn (``ipmc validate --series 48
 #: --draw-geometry --seed 100``), the axis is off the true vertical by 1.25e-4 rad
-#: RMS (mean 1.2e-5), against a parabola u of about 1.3e-5; with the presets' layout
-#: it is one draw, 9.2e-5 in every seed. The components see the whole of it: fitted
+#: RMS (mean 1.2e-5), against a parabola u of about 1.3e-5; 9.4e-5 RMS over the 16
+#: layouts of ``benchmarks.error_budget --seeds 16 --draw-geometry`` (its ``reference
+#: axis phi(0)`` line: mean 6.6e-5, std 7.0e-5); the larger is taken. With the
+#: presets' layout it is one draw, 9.2e-5 in every seed. The components see the whole of it: fitted
 #: per series to the axial error against the deflection and the deflection's
 #: against the axial component (an axis turned by delta moves them by +delta x
 #: deflection and -delta x axial), the turn is 1.7e-4 rad RMS over 12 of those
