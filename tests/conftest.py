@@ -80,3 +80,23 @@ def drawn_sequence(tmp_path: Path) -> Path:
     folder = tmp_path / "frames"
     write_frames(folder, [drawn_scene(3.0 * i) for i in range(12)])
     return folder
+
+
+def true_camera_reference(spec, background: np.ndarray):
+    """``full`` mode's parameters for a rendered scene and its reference (frame 0),
+    measured with the scene's true camera: (FullParameters, FullReference)."""
+    from metrology.full import FullParameters, full_reference
+    from metrology.synth import render_frame
+    from metrology.synth.camera import scene_camera_model
+
+    parameters = FullParameters(
+        circle_offset_mm=spec.background_offset_mm,
+        camera_distance_mm=spec.distance_mm,
+        blur_sigma_px=spec.blur_sigma_px,
+    )
+    reference = full_reference(
+        render_frame(spec, 0, background=background)[0],
+        parameters=parameters,
+        camera=scene_camera_model(spec),
+    )
+    return parameters, reference

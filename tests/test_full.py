@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import true_camera_reference
 
 from calibration.model import CameraModel
 from metrology.errors import MetrologyError
@@ -297,16 +298,7 @@ def test_the_tips_along_u_follows_the_image_noise(noise_sigma):
     for seed in range(1, 13):
         spec = make_preset("sweep", n_frames=31, seed=seed, noise_sigma=noise_sigma)
         background = render_background(spec)
-        parameters = FullParameters(
-            circle_offset_mm=spec.background_offset_mm,
-            camera_distance_mm=spec.distance_mm,
-            blur_sigma_px=spec.blur_sigma_px,
-        )
-        reference = full_reference(
-            render_frame(spec, 0, background=background)[0],
-            parameters=parameters,
-            camera=scene_camera_model(spec),
-        )
+        parameters, reference = true_camera_reference(spec, background)
         image, truth = render_frame(spec, 12, background=background)
         result = measure_full_frame(image, reference, parameters=parameters)
         s = reference.scale.scale_px_per_mm

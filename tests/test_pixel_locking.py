@@ -15,19 +15,17 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+from conftest import true_camera_reference
 
 from metrology import full
 from metrology.centerline import extract_centerline
 from metrology.full import (
     PROFILE_LOCK_PX,
-    FullParameters,
     end_lock_px,
-    full_reference,
     measure_full_frame,
 )
 from metrology.segmentation import auto_threshold, segment_strip
 from metrology.synth import make_preset, render_background, render_frame
-from metrology.synth.camera import scene_camera_model
 
 #: Sub-pixel positions of the clamp across the strip: one pixel in eighths.
 PHASES = np.arange(8) / 8.0
@@ -167,16 +165,7 @@ def small_bends():
             theta_tip_deg=(0.0, 0.12, 0.48, 1.0, 3.0),
         )
         background = render_background(spec)
-        parameters = FullParameters(
-            circle_offset_mm=spec.background_offset_mm,
-            camera_distance_mm=spec.distance_mm,
-            blur_sigma_px=spec.blur_sigma_px,
-        )
-        reference = full_reference(
-            render_frame(spec, 0, background=background)[0],
-            parameters=parameters,
-            camera=scene_camera_model(spec),
-        )
+        parameters, reference = true_camera_reference(spec, background)
         for frame in range(1, len(spec.theta_tip_deg)):
             image, truth = render_frame(spec, frame, background=background)
             values = measure_full_frame(image, reference, parameters=parameters).values
