@@ -707,8 +707,9 @@ def _register_validate(subparsers) -> None:
         help="render, calibrate and measure N independent series (scene and calibration "
         "seeds SEED..SEED+N-1), each into DIR/series_<k>/ when N > 1, and pool their "
         "frames for the errors and targets; terms drawn once per series (the calibration, "
-        "the reference frame, the end's offset) are then checked over N draws, and each "
-        "series' coverage and U/|e| is listed below the table",
+        "the reference frame, the end's offset) are then checked over N draws, each "
+        "series' coverage and U/|e| is listed below the table, and the pooled checks' 90 "
+        "%% intervals over resampled series with the per-frame U/|e| last",
     )
     parser.add_argument(
         "--calibration-views",
