@@ -1776,6 +1776,56 @@ def _shape_quantities(
     }
 
 
+@dataclass(frozen=True)
+class _LensOffset:
+    """How one drawn lens moves a frame's points, its tip, T(0) and the axis, from
+    the lenses' mean (mm, mm, mm, rad)."""
+
+    body: np.ndarray
+    tip: np.ndarray
+    tip0: np.ndarray
+    phi0: float
+
+
+@dataclass(frozen=True)
+class _LensOffsets:
+    """Every drawn lens's :class:`_LensOffset` for one frame."""
+
+    body: np.ndarray  # (K, N, 2)
+    tip: np.ndarray  # (K, 2)
+    tip0: np.ndarray  # (K, 2)
+    phi0: np.ndarray  # (K,)
+
+    def pick(self, rng: np.random.Generator) -> _LensOffset:
+        k = int(rng.integers(self.tip.shape[0]))
+        return _LensOffset(self.body[k], self.tip[k], self.tip0[k], float(self.phi0[k]))
+
+
+def _lens_offsets(
+    result: FullResult, reference: FullReference, scale_px_per_mm: float
+) -> _LensOffsets | None:
+    """The lenses drawn from the calibration, as moves about their mean, for the
+    Monte Carlo (None without lens draws)."""
+    draws = reference.calibration_draws
+    if draws is None or result.centerline is None or reference.tip0_draws_mm is None:
+        return None
+    body = draws.to_mm(result.centerline.points_px, scale_px_per_mm)
+    body[:, 0, :] = 0.0  # C itself, the origin under every lens
+    tip = draws.to_mm(result.centerline.tip_px, scale_px_per_mm)[:, 0, :]
+    tip0 = reference.tip0_draws_mm
+    phi0 = (
+        np.full(tip.shape[0], reference.phi0_rad)
+        if reference.phi0_draws_rad is None
+        else reference.phi0_draws_rad
+    )
+    return _LensOffsets(
+        body - body.mean(axis=0),
+        tip - tip.mean(axis=0),
+        tip0 - tip0.mean(axis=0),
+        phi0 - phi0.mean(),
+    )
+
+
 def monte_carlo_uncertainties(
     result: FullResult,
     reference: FullReference,
@@ -1791,7 +1841,9 @@ def monte_carlo_uncertainties(
     noise with the residuals' autocorrelation, the tip along the strip (its
     localisation, the end model's per-frame part, and its shared offset, which
     moves T(0) along its own tangent by the same amount), the end model's common
-    offset, the clamp, the scale, and T(0) by its covariance; the shape is then
+    offset, the clamp, the scale, T(0) by its covariance and the reference axis,
+    and, with a camera model's lens draws (:mod:`metrology.calibration_terms`), one
+    drawn lens's moves of the points, the tip, T(0) and the axis; the shape is then
     fitted anew, and theta_tip moved by the end-tangent model term.
 
     Parameters
@@ -1842,11 +1894,15 @@ def monte_carlo_uncertainties(
     tip_normal = np.array([tangent[1], -tangent[0]])
     lock_extra = math.sqrt(max((PROFILE_LOCK_PX / s) ** 2 - shape.u_tip_across_mm**2, 0.0))
     u_theta_model = theta_model_rad(shape, reference)
+    lenses = _lens_offsets(result, reference, s)
     draws: dict[str, list[float]] = {name: [] for name in MONTE_CARLO_QUANTITIES}
     for _ in range(n_samples):
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
         points = body.copy()
         points[1:] += noise[:, None] * normals
+        lens = None if lenses is None else lenses.pick(rng)
+        if lens is not None:
+            points[1:] += lens.body[1:]
         points[1:] += u_cal * rng.standard_normal((n, 2)) / math.sqrt(max(n, 1))
         shift = u_clamp * rng.standard_normal(2)
         points[1:] += shift
@@ -1857,6 +1913,8 @@ def monte_carlo_uncertainties(
         # The fit uses the tip only for its distance along the strip: the common
         # offset moves the fitted end as a whole, after the fit.
         tip = tip_raw + shift + (along + shared) * tangent
+        if lens is not None:
+            tip = tip + lens.tip
         # Where the pixel locking floors the tip's across u, the fit's draws fall
         # short of it: the rest is drawn as an offset across the end.
         locking = lock_extra * rng.standard_normal() * tip_normal
@@ -1865,7 +1923,11 @@ def monte_carlo_uncertainties(
             + chol0 @ rng.standard_normal(2)
             + common
             + shared * reference.tip0_tangent
+            + (0.0 if lens is None else lens.tip0)
         )
+        phi0 = reference.phi0_rad + reference.u_phi0_rad * rng.standard_normal()
+        if lens is not None:
+            phi0 += lens.phi0
         ratio = s / (s + u_s * rng.standard_normal())
         try:
             sample = fit_shape(
@@ -1876,7 +1938,7 @@ def monte_carlo_uncertainties(
         values = _shape_quantities(
             sample,
             tip0 * ratio,
-            reference.phi0_rad + reference.u_phi0_rad * rng.standard_normal(),
+            phi0,
             tip_offset=(common + locking) * ratio,
             # The arc length's end model replaces the tip's (per frame and shared):
             # its own measured bias, not the tip's along-strip offsets.

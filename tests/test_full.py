@@ -172,6 +172,36 @@ def test_monte_carlo_agrees_with_first_order(pinhole_scene):
     assert set(sampled) == {f"{name}_u_mc" for name in MONTE_CARLO_QUANTITIES}
 
 
+def test_monte_carlo_samples_the_calibrations_lenses(sweep_validation):
+    # With a calibrated camera the first-order budget takes the calibration's share
+    # from lenses drawn from the model's covariance; the Monte Carlo draws one of
+    # those lenses per sample (the points, the tip, T(0) and the axis it moves).
+    # The first series' own scene and camera; the displacement's and the components'
+    # calibration share is a large part of U there.
+    import cv2
+
+    from calibration.model import load_camera_model
+
+    series = sweep_validation.out_dir / "series_0"
+    camera = load_camera_model(series / "calibration" / "camera.yaml")
+    parameters = FullParameters(circle_offset_mm=4.0, camera_distance_mm=200.0, blur_sigma_px=0.7)
+    frames = [cv2.imread(str(series / "scene" / f"frame_{i:04d}.png")) for i in (0, 9, 18, 27)]
+    reference = full_reference(frames[0], parameters=parameters, camera=camera)
+    assert reference.calibration_draws is not None and reference.phi0_draws_rad is not None
+    rng = np.random.default_rng(11)
+    names = ("tip_x_mm", "tip_y_mm", "displacement_mm", "deflection_mm", "axial_mm")
+    for image in frames[1:]:
+        result = measure_full_frame(image, reference, parameters=parameters)
+        sampled = monte_carlo_uncertainties(
+            result, reference, parameters=parameters, n_samples=200, rng=rng
+        )
+        for name in (*names, "arc_length_mm"):
+            # 200 draws: about 5 %; 32 lenses resampled add a little: within 25 %.
+            assert sampled[f"{name}_u_mc"] == pytest.approx(
+                result.values[f"{name}_u"], rel=0.25
+            ), name
+
+
 def test_camera_model_corrects_the_distortion():
     spec = make_preset("sweep", n_frames=7)
     background = render_background(spec)
