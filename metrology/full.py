@@ -847,11 +847,11 @@ AXIS_MIN_STRETCH_KNOTS = 2.0
 #: RMS (mean 1.2e-5), against a parabola u of about 1.3e-5; 9.4e-5 RMS over the 16
 #: layouts of ``benchmarks.error_budget --seeds 16 --draw-geometry`` (its ``reference
 #: axis phi(0)`` line: mean 6.6e-5, std 7.0e-5); the larger is taken. With the
-#: presets' layout it is one draw, 9.2e-5 in every seed. The components see the whole of it: fitted
-#: per series to the axial error against the deflection and the deflection's
-#: against the axial component (an axis turned by delta moves them by +delta x
-#: deflection and -delta x axial), the turn is 1.7e-4 rad RMS over 12 of those
-#: series with their calibrated cameras. (Measured as the mean over noise seeds,
+#: presets' layout it is one draw, 9.2e-5 in every seed. The components see the
+#: whole of it: fitted per series to the axial error against the deflection and the
+#: deflection's against the axial component (an axis turned by delta moves them by
+#: +delta x deflection and -delta x axial), the turn is 1.7e-4 rad RMS over 12 of
+#: those series with their calibrated cameras. (Measured as the mean over noise seeds,
 #: ``benchmarks.error_budget``, the per-layout turns averaged out to 6.2e-5, the
 #: term before.)
 AXIS_MODEL_RAD = 1.25e-4
