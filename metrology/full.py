@@ -1262,11 +1262,7 @@ def _reference_at_clamp(
         tip0_mm=result.tip_mm,
         tip0_cov_mm2=result.tip_cov_mm2,
         tip0_tangent=result.tip_tangent,
-        tip0_draws_mm=(
-            None
-            if draws is None
-            else draws.to_mm(result.centerline.tip_px, scale.scale_px_per_mm)[:, 0, :]
-        ),
+        tip0_draws_mm=result.tip_draws_mm,
         phi0_draws_rad=phi0_draws,
     )
 
@@ -1777,42 +1773,41 @@ def _shape_quantities(
 
 
 @dataclass(frozen=True)
-class _LensOffset:
-    """How one drawn lens moves a frame's points, its tip, T(0) and the axis, from
-    the lenses' mean (mm, mm, mm, rad)."""
-
-    body: np.ndarray
-    tip: np.ndarray
-    tip0: np.ndarray
-    phi0: float
-
-
-@dataclass(frozen=True)
 class _LensOffsets:
-    """Every drawn lens's :class:`_LensOffset` for one frame."""
+    """How each lens drawn from the calibration moves a frame's points, its tip,
+    T(0) and the axis from the lenses' mean (mm, mm, mm, rad): one lens of no move
+    without draws."""
 
     body: np.ndarray  # (K, N, 2)
     tip: np.ndarray  # (K, 2)
     tip0: np.ndarray  # (K, 2)
     phi0: np.ndarray  # (K,)
 
-    def pick(self, rng: np.random.Generator) -> _LensOffset:
-        k = int(rng.integers(self.tip.shape[0]))
-        return _LensOffset(self.body[k], self.tip[k], self.tip0[k], float(self.phi0[k]))
+    def pick(self, rng: np.random.Generator) -> int:
+        """A lens at random (drawing nothing from ``rng`` when there is one)."""
+        n_lenses = self.tip.shape[0]
+        return int(rng.integers(n_lenses)) if n_lenses > 1 else 0
 
 
 def _lens_offsets(
     result: FullResult, reference: FullReference, scale_px_per_mm: float
-) -> _LensOffsets | None:
+) -> _LensOffsets:
     """The lenses drawn from the calibration, as moves about their mean, for the
-    Monte Carlo (None without lens draws)."""
+    Monte Carlo."""
     draws = reference.calibration_draws
-    if draws is None or result.centerline is None or reference.tip0_draws_mm is None:
-        return None
+    n_points = 0 if result.body_mm is None else result.body_mm.shape[0]
+    if (
+        draws is None
+        or result.centerline is None
+        or result.tip_draws_mm is None
+        or reference.tip0_draws_mm is None
+    ):
+        return _LensOffsets(
+            np.zeros((1, n_points, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1)
+        )
     body = draws.to_mm(result.centerline.points_px, scale_px_per_mm)
     body[:, 0, :] = 0.0  # C itself, the origin under every lens
-    tip = draws.to_mm(result.centerline.tip_px, scale_px_per_mm)[:, 0, :]
-    tip0 = reference.tip0_draws_mm
+    tip, tip0 = result.tip_draws_mm, reference.tip0_draws_mm
     phi0 = (
         np.full(tip.shape[0], reference.phi0_rad)
         if reference.phi0_draws_rad is None
@@ -1900,9 +1895,8 @@ def monte_carlo_uncertainties(
         noise = shape.noise_sigma_mm * (factor @ rng.standard_normal(n))
         points = body.copy()
         points[1:] += noise[:, None] * normals
-        lens = None if lenses is None else lenses.pick(rng)
-        if lens is not None:
-            points[1:] += lens.body[1:]
+        lens = lenses.pick(rng)
+        points[1:] += lenses.body[lens, 1:]
         points[1:] += u_cal * rng.standard_normal((n, 2)) / math.sqrt(max(n, 1))
         shift = u_clamp * rng.standard_normal(2)
         points[1:] += shift
@@ -1913,8 +1907,7 @@ def monte_carlo_uncertainties(
         # The fit uses the tip only for its distance along the strip: the common
         # offset moves the fitted end as a whole, after the fit.
         tip = tip_raw + shift + (along + shared) * tangent
-        if lens is not None:
-            tip = tip + lens.tip
+        tip = tip + lenses.tip[lens]
         # Where the pixel locking floors the tip's across u, the fit's draws fall
         # short of it: the rest is drawn as an offset across the end.
         locking = lock_extra * rng.standard_normal() * tip_normal
@@ -1923,11 +1916,11 @@ def monte_carlo_uncertainties(
             + chol0 @ rng.standard_normal(2)
             + common
             + shared * reference.tip0_tangent
-            + (0.0 if lens is None else lens.tip0)
+            + lenses.tip0[lens]
         )
-        phi0 = reference.phi0_rad + reference.u_phi0_rad * rng.standard_normal()
-        if lens is not None:
-            phi0 += lens.phi0
+        phi0 = (
+            reference.phi0_rad + reference.u_phi0_rad * rng.standard_normal() + lenses.phi0[lens]
+        )
         ratio = s / (s + u_s * rng.standard_normal())
         try:
             sample = fit_shape(

@@ -420,8 +420,8 @@ class HonestyInterval:
     coverage_interval: tuple[float, float]
     u_ratio: float
     u_ratio_interval: tuple[float, float]
-    frame_ratio: float = math.nan
-    frame_ratio_interval: tuple[float, float] = (math.nan, math.nan)
+    frame_ratio: float
+    frame_ratio_interval: tuple[float, float]
 
 
 def _weighted_median(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
